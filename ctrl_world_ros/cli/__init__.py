@@ -1,0 +1,1 @@
+"""The ``ctrl-world`` command line: one module per command group."""

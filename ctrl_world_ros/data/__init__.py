@@ -1,0 +1,1 @@
+"""Datasets and episode readers (no rclpy)."""

@@ -1,0 +1,1 @@
+"""DROID robot facts: URDF, kinematics, action semantics and adapters (no rclpy)."""

@@ -1,0 +1,42 @@
+"""ament_python set-up for ctrl_world_ros."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'ctrl_world_ros'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*']),
+    package_data={package_name: ['robot/urdf/*.urdf', 'robot/assets/*']},
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*')),
+        ('share/' + package_name + '/msg_docs', glob('msg_docs/*.md')),
+    ],
+    python_requires='>=3.10',
+    install_requires=[
+        'setuptools',
+        'numpy>=1.26',
+        'scipy>=1.11',
+        'torch>=2.4',
+        'pytorch-kinematics>=0.7',
+        'safetensors>=0.4',
+        'tqdm>=4.60',
+        'PyYAML>=6.0',
+    ],
+    zip_safe=False,
+    maintainer='ctrl_world_ros maintainers',
+    maintainer_email='maintainers@ctrl-world-ros.invalid',
+    description='Ctrl-World video world model as a virtual DROID robot for ROS 2.',
+    license='Apache-2.0',
+    extras_require={'test': ['pytest']},
+    entry_points={
+        'console_scripts': [
+            'ctrl-world = ctrl_world_ros.cli.main:main',
+        ],
+    },
+)

@@ -1,0 +1,16 @@
+"""ament_flake8 (99 columns, single quotes, google import order) over all Python sources."""
+
+from pathlib import Path
+
+from ament_flake8.main import main_with_errors
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+CHECKED = ['ctrl_world_ros', 'test', 'bench', 'setup.py']
+
+
+@pytest.mark.linter
+def test_flake8():
+    paths = [str(REPO_ROOT / name) for name in CHECKED if (REPO_ROOT / name).exists()]
+    rc, errors = main_with_errors(argv=paths)
+    assert rc == 0, f'flake8 found {len(errors)} problem(s):\n' + '\n'.join(errors)
