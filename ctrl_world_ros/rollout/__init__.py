@@ -1,0 +1,1 @@
+"""The imagination engine: frame memory, history selection, chunking, prediction (no rclpy)."""
