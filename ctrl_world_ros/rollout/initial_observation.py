@@ -1,0 +1,124 @@
+"""Initial observations an imagined episode starts from: 3 views + joints + gripper.
+
+Sources: numpy arrays, image files, or one frame of a DROID-format episode (the
+annotation JSON + per-view mp4 layout of the Ctrl-World extraction, both the 15 Hz
+``droid_subset`` files and the ``droid_new_setup`` clips). MCAP bags are read by the bag
+module.
+"""
+
+from dataclasses import dataclass
+import json
+from pathlib import Path
+from typing import Sequence, Union
+
+import cv2
+import numpy as np
+
+PathLike = Union[str, Path]
+
+
+@dataclass(frozen=True)
+class InitialObservation:
+    """Where an episode starts.
+
+    Attributes:
+        images: [V, H, W, 3] uint8 RGB views (exterior_1, exterior_2, wrist).
+        joint_position: [7] joint positions, rad.
+        gripper_position: gripper position, 0 open .. 1 closed.
+        instruction: language instruction ('' for none).
+        source: human-readable origin, recorded in episode metadata.
+
+    """
+
+    images: np.ndarray
+    joint_position: np.ndarray
+    gripper_position: float
+    instruction: str = ''
+    source: str = 'arrays'
+
+    def __post_init__(self):
+        images = np.asarray(self.images)
+        if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
+            raise ValueError('initial images must be uint8 [V, H, W, 3] RGB, got '
+                             f'{images.dtype} {images.shape}')
+        joints = np.asarray(self.joint_position, dtype=np.float64)
+        if joints.shape != (7,) or not np.all(np.isfinite(joints)):
+            raise ValueError(f'initial joint positions must be 7 finite values, got {joints}')
+        gripper = float(self.gripper_position)
+        if not 0.0 <= gripper <= 1.0:
+            raise ValueError(f'gripper position must be in [0, 1], got {gripper}')
+        object.__setattr__(self, 'images', images)
+        object.__setattr__(self, 'joint_position', joints)
+        object.__setattr__(self, 'gripper_position', gripper)
+
+    @property
+    def num_views(self) -> int:
+        """Return the number of camera views V."""
+        return int(self.images.shape[0])
+
+    def resized(self, height: int, width: int) -> 'InitialObservation':
+        """Return a copy with every view resized to height x width (area interpolation)."""
+        if self.images.shape[1:3] == (height, width):
+            return self
+        views = np.stack([cv2.resize(view, (width, height), interpolation=cv2.INTER_AREA)
+                          for view in self.images])
+        return InitialObservation(views, self.joint_position, self.gripper_position,
+                                  self.instruction, self.source)
+
+
+def from_image_files(paths: Sequence[PathLike], joint_position, gripper_position: float,
+                     instruction: str = '') -> InitialObservation:
+    """Read one image file per view (any format OpenCV reads; stored RGB)."""
+    views = []
+    for path in paths:
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise FileNotFoundError(f'cannot read an image from {path}')
+        views.append(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
+    shapes = {view.shape for view in views}
+    if len(shapes) != 1:
+        raise ValueError(f'views differ in size: {sorted(shapes)}')
+    return InitialObservation(np.stack(views), joint_position, gripper_position, instruction,
+                              source='files:' + ','.join(str(p) for p in paths))
+
+
+def read_video_frame(path: PathLike, index: int) -> np.ndarray:
+    """Return frame ``index`` of a video as uint8 [H, W, 3] RGB."""
+    capture = cv2.VideoCapture(str(path))
+    if not capture.isOpened():
+        raise FileNotFoundError(f'cannot open video {path}')
+    try:
+        capture.set(cv2.CAP_PROP_POS_FRAMES, index)
+        ok, frame = capture.read()
+    finally:
+        capture.release()
+    if not ok:
+        raise ValueError(f'video {path} has no frame {index}')
+    return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+
+
+def from_droid_episode(annotation: PathLike, frame: int = 0) -> InitialObservation:
+    """Read video frame ``frame`` of a DROID-format episode and its joints and gripper.
+
+    ``annotation`` is ``<root>/annotation/<split>/<id>.json``; its ``videos[i].video_path``
+    entries are relative to ``<root>``. The joints come from the per-frame ``joints``
+    field (7 joints + gripper, one row per video frame).
+    """
+    annotation = Path(annotation)
+    if not annotation.is_file():
+        raise FileNotFoundError(f'no DROID annotation file at {annotation}')
+    data = json.loads(annotation.read_text(encoding='utf-8'))
+    for key in ('videos', 'joints'):
+        if key not in data:
+            raise ValueError(f'{annotation}: no field {key!r}; not a DROID-format annotation')
+    joints = np.asarray(data['joints'], dtype=np.float64)
+    if joints.ndim != 2 or joints.shape[1] != 8:
+        raise ValueError(f'{annotation}: joints must be [T, 8], got {joints.shape}')
+    if not 0 <= frame < len(joints):
+        raise ValueError(f'{annotation}: frame {frame} outside 0..{len(joints) - 1}')
+    root = annotation.parents[2]
+    views = np.stack([read_video_frame(root / video['video_path'], frame)
+                      for video in data['videos']])
+    texts = data.get('texts') or ['']
+    return InitialObservation(views, joints[frame, :7], float(np.clip(joints[frame, 7], 0, 1)),
+                              str(texts[0]), source=f'droid:{annotation}#{frame}')
