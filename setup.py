@@ -33,7 +33,7 @@ setup(
     maintainer_email='maintainers@ctrl-world-ros.invalid',
     description='Ctrl-World video world model as a virtual DROID robot for ROS 2.',
     license='Apache-2.0',
-    extras_require={'test': ['pytest']},
+    extras_require={'test': ['pytest'], 'sim': ['mujoco>=3.1']},
     entry_points={
         'console_scripts': [
             'ctrl-world = ctrl_world_ros.cli.main:main',
