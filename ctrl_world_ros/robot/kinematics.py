@@ -128,17 +128,17 @@ class ForwardKinematics:
 
     @property
     def description(self) -> RobotDescription:
-        """The arm description the chain was built from."""
+        """Return the arm description the chain was built from."""
         return self._description
 
     @property
     def device(self) -> torch.device:
-        """Device of the chain and of the results."""
+        """Return the device of the chain and of the results."""
         return self._device
 
     @property
     def dtype(self) -> torch.dtype:
-        """Floating dtype of the chain and of the results."""
+        """Return the floating dtype of the chain and of the results."""
         return self._dtype
 
     def _joint_tensor(self, q: Union[torch.Tensor, np.ndarray]) -> torch.Tensor:
