@@ -128,16 +128,16 @@ class SamplerConfig:
 
 #: Named presets; edit them here. 'official' follows the reference rollout scripts
 #: (config.py: guidance_scale 2, num_inference_steps 50, bf16; pipeline: min_guidance_scale
-#: 1.0, uncond and cond in one batched forward). 'fast' is provisional: Euler with half the
-#: steps (25, SVD's own default), because on the Karras(0.002, 700, rho 7) schedule Euler
-#: beats Heun at ~20-25 denoiser evaluations on the analytic tests (Heun only wins from ~50
-#: evaluations on); re-decide it with measured video quality. 'accurate' is Heun at the
-#: official cost (49 evaluations), measurably closer to the exact ODE solution there.
+#: 1.0, uncond and cond in one batched forward). 'fast' is the real-time setting: 8 Euler
+#: steps starting at sigma_max 80 (EDM's choice; on the analytic tests Euler beats Heun
+#: below ~50 denoiser evaluations, and starting at 80 rather than 700 helps both at few
+#: steps); its quality loss against 'official' is to be measured on trained weights.
+#: 'accurate' is Heun at the official cost (49 evaluations), closer to the exact ODE.
 SAMPLER_PRESETS: Mapping[str, SamplerConfig] = MappingProxyType({
     'official': SamplerConfig(method='euler', steps=50, min_guidance=1.0, max_guidance=2.0,
                               cfg_mode='batched', dtype='bfloat16'),
-    'fast': SamplerConfig(method='euler', steps=25, min_guidance=1.0, max_guidance=2.0,
-                          cfg_mode='batched', dtype='bfloat16'),
+    'fast': SamplerConfig(method='euler', steps=8, sigma_max=80.0, min_guidance=1.0,
+                          max_guidance=2.0, cfg_mode='batched', dtype='bfloat16'),
     'accurate': SamplerConfig(method='heun', steps=25, min_guidance=1.0, max_guidance=2.0,
                               cfg_mode='batched', dtype='bfloat16'),
 })
