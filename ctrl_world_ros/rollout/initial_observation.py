@@ -1,9 +1,8 @@
 """Initial observations an imagined episode starts from: 3 views + joints + gripper.
 
-Sources: numpy arrays, image files, or one frame of a DROID-format episode (the
-annotation JSON + per-view mp4 layout of the Ctrl-World extraction, both the 15 Hz
-``droid_subset`` files and the ``droid_new_setup`` clips). MCAP bags are read by the bag
-module.
+Sources: numpy arrays, image files, one frame of a DROID-format episode (the annotation
+JSON + per-view mp4 layout of the Ctrl-World extraction, both the 15 Hz ``droid_subset``
+files and the ``droid_new_setup`` clips), or the first frame of a recorded MCAP episode.
 """
 
 from dataclasses import dataclass
@@ -13,6 +12,10 @@ from typing import Sequence, Union
 
 import cv2
 import numpy as np
+
+from ctrl_world_ros.bag import topics
+from ctrl_world_ros.bag.episode_reader import EpisodeReader, image_to_rgb
+from ctrl_world_ros.robot.description import finger_to_gripper
 
 PathLike = Union[str, Path]
 
@@ -122,3 +125,37 @@ def from_droid_episode(annotation: PathLike, frame: int = 0) -> InitialObservati
     texts = data.get('texts') or ['']
     return InitialObservation(views, joints[frame, :7], float(np.clip(joints[frame, 7], 0, 1)),
                               str(texts[0]), source=f'droid:{annotation}#{frame}')
+
+
+def from_episode_bag(path: PathLike, image_topics: Sequence[str] = topics.IMAGE_TOPICS,
+                     joint_states_topic: str = topics.JOINT_STATES) -> InitialObservation:
+    """Read the first views, joint state and instruction of a recorded MCAP episode.
+
+    Works on the node's and the simulator's episodes (or any bag with these topics). The
+    gripper is the 8th joint of the first joint state: a ``*finger_joint`` opening in m is
+    converted to the 0 open .. 1 closed convention, any other joint is taken as 0..1.
+    """
+    with EpisodeReader(path, require_episode=False) as reader:
+        available = reader.topics()
+        missing = [t for t in (*image_topics, joint_states_topic) if t not in available]
+        if missing:
+            raise ValueError(f'{path}: no topics {missing} (has {sorted(available)})')
+        views = []
+        for topic in image_topics:
+            first = next(iter(reader.messages(topic)))
+            views.append(image_to_rgb(first.message))
+        state = next(iter(reader.messages(joint_states_topic))).message
+        instruction = ''
+        if topics.INSTRUCTION in available:
+            instruction = str(next(iter(reader.messages(topics.INSTRUCTION))).message.data)
+    positions = np.asarray(state.position, dtype=np.float64)
+    if positions.shape[0] < 7:
+        raise ValueError(f'{path}: the first joint state has {positions.shape[0]} joints, '
+                         'fewer than 7')
+    gripper = 0.0
+    if positions.shape[0] > 7:
+        name = str(state.name[7]) if len(state.name) > 7 else ''
+        raw = float(positions[7])
+        gripper = float(finger_to_gripper(raw)) if name.endswith('finger_joint') else raw
+    return InitialObservation(np.stack(views), positions[:7], float(np.clip(gripper, 0, 1)),
+                              instruction, source=f'bag:{path}')

@@ -4,8 +4,11 @@ import cv2
 import numpy as np
 import pytest
 
+from ctrl_world_ros.bag import topics
+from ctrl_world_ros.bag.episode_writer import EpisodeWriter
+from ctrl_world_ros.robot.description import gripper_to_finger, RobotDescription
 from ctrl_world_ros.rollout.initial_observation import (
-    from_droid_episode, from_image_files, InitialObservation)
+    from_droid_episode, from_episode_bag, from_image_files, InitialObservation)
 
 
 def _views(count=3, height=48, width=80) -> np.ndarray:
@@ -59,3 +62,37 @@ def test_droid_new_setup_clips_work_too(droid_dir):
     annotation = droid_dir / 'droid_new_setup' / 'annotation' / 'val' / '0001.json'
     observation = from_droid_episode(annotation)
     assert observation.num_views == 3 and observation.instruction
+
+
+def _image_message(view: np.ndarray, stamp_ns: int) -> dict:
+    height, width = view.shape[:2]
+    return {'header': {'stamp': {'sec': stamp_ns // 10**9, 'nanosec': stamp_ns % 10**9},
+                       'frame_id': 'camera'},
+            'height': height, 'width': width, 'encoding': 'rgb8', 'is_bigendian': 0,
+            'step': width * 3, 'data': view.tobytes()}
+
+
+def test_episode_bag_gives_its_first_frame_joints_and_instruction(tmp_path):
+    views = _views()
+    joints = np.arange(7) * 0.1
+    names = [*RobotDescription().joint_names, RobotDescription().gripper_joint_name]
+    path = tmp_path / 'episode.mcap'
+    with EpisodeWriter(path, {'model_name': 'tiny'}) as writer:
+        writer.register_default_topics()
+        writer.write(topics.INSTRUCTION, {'data': 'stack the blocks'}, 0)
+        for step in range(2):
+            stamp = step * 66_666_667
+            for topic, view in zip(topics.IMAGE_TOPICS, views):
+                writer.write(topic, _image_message(view if step == 0 else 255 - view, stamp),
+                             stamp)
+            writer.write(topics.JOINT_STATES, {
+                'header': {'stamp': {'sec': 0, 'nanosec': stamp}, 'frame_id': ''},
+                'name': names, 'position': [*(joints + step), float(gripper_to_finger(0.75))],
+                'velocity': [0.0] * 8, 'effort': []}, stamp)
+    observation = from_episode_bag(path)
+    assert np.array_equal(observation.images, views)
+    assert np.allclose(observation.joint_position, joints)
+    assert observation.gripper_position == pytest.approx(0.75)
+    assert observation.instruction == 'stack the blocks'
+    with pytest.raises(ValueError, match='no topics'):
+        from_episode_bag(path, image_topics=('/missing/image',))
