@@ -1,0 +1,391 @@
+"""Tabletop tasks of the reference simulator: layouts, instructions, success checks.
+
+A task is an immutable definition; :meth:`Task.sample` draws one episode (which
+objects, where, which instruction) from a numpy Generator, and the checks take that
+episode and a :class:`SimState` snapshot of the simulator, so nothing here holds
+mutable state. Tasks:
+
+- ``pick_place``: "put the red block in the bowl" (bowl + 3 blocks).
+- ``stack``: "stack the green block on the blue block" (3 blocks).
+- ``push_to_region``: "push the yellow block onto the orange square" (2 blocks and a
+  square marker on the table).
+- ``place_on_towel``: "put the blue block on the towel" (towel + 3 blocks).
+
+Instruction following: the instructed object moved (> 3 cm) and no distractor did.
+Positions are in the base frame (table top z = 0), metres.
+"""
+
+from dataclasses import dataclass
+import difflib
+import math
+from types import MappingProxyType
+from typing import Dict, FrozenSet, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ctrl_world_ros.sim.scene import BlockSpec, SceneSpec, TABLE_TOP_Z
+
+WORKSPACE = ((0.40, 0.68), (-0.24, 0.24))
+"""Where objects are placed: (x range, y range) in the base frame, m."""
+
+MOVED_THRESHOLD = 0.03
+"""Displacement above which an object counts as moved, m."""
+
+_CLEARANCE = 0.03
+_MAX_TRIES = 2000
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Initial pose of one object on the table.
+
+    Attributes:
+        name: object (body) name.
+        x: position x, m.
+        y: position y, m.
+        z: height of the body origin (resting on the table), m.
+        yaw: rotation about z, rad.
+
+    """
+
+    name: str
+    x: float
+    y: float
+    z: float
+    yaw: float
+
+
+@dataclass(frozen=True)
+class TaskEpisode:
+    """One sampled episode of a task.
+
+    Attributes:
+        task: task name.
+        instruction: the language instruction.
+        target: the object to manipulate.
+        goal: where it goes: 'bowl', 'towel', 'region' or a block name (stack).
+        distractors: other objects on the table, which should not move.
+        placements: initial poses of every object on the table.
+        region_center: (x, y) of the square marker, m, or None when not used.
+
+    """
+
+    task: str
+    instruction: str
+    target: str
+    goal: str
+    distractors: Tuple[str, ...]
+    placements: Tuple[Placement, ...]
+    region_center: Optional[Tuple[float, float]] = None
+
+    @property
+    def objects(self) -> Tuple[str, ...]:
+        """Return the names of all objects on the table."""
+        return tuple(p.name for p in self.placements)
+
+
+@dataclass(frozen=True)
+class SimState:
+    """What the checks need of the simulator at one moment.
+
+    Attributes:
+        objects: name -> [7] pose (position m, quaternion w x y z) of every object.
+        initial: name -> [7] pose at the episode start.
+        held: objects touching both fingers.
+        gripper_position: 0 open .. 1 closed.
+        tcp_position: [3] grasp point, m.
+
+    """
+
+    objects: Mapping[str, np.ndarray]
+    initial: Mapping[str, np.ndarray]
+    held: FrozenSet[str]
+    gripper_position: float
+    tcp_position: np.ndarray
+
+    def displacement(self, name: str) -> float:
+        """How far an object moved since the episode start, m."""
+        return float(np.linalg.norm(self.objects[name][:3] - self.initial[name][:3]))
+
+
+@dataclass(frozen=True)
+class TaskEvaluation:
+    """Checks of one episode at one moment.
+
+    Attributes:
+        success: the instruction is fulfilled.
+        instruction_followed: the instructed object moved and no distractor did.
+        target_moved: the instructed object moved more than MOVED_THRESHOLD.
+        moved_distractors: distractors that moved more than MOVED_THRESHOLD.
+
+    """
+
+    success: bool
+    instruction_followed: bool
+    target_moved: bool
+    moved_distractors: Tuple[str, ...]
+
+
+def _yaw(quat: np.ndarray) -> float:
+    w, x, y, z = quat
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+class Task:
+    """Base class of the tasks: sampling helpers and the instruction-following check.
+
+    Args:
+        scene: the scene inventory (block sizes, bowl, towel, region).
+
+    """
+
+    name = ''
+    templates: Tuple[str, ...] = ()
+
+    def __init__(self, scene: SceneSpec) -> None:
+        """Keep the inventory."""
+        self._scene = scene
+        self._blocks = {block.name: block for block in scene.blocks}
+
+    @property
+    def scene(self) -> SceneSpec:
+        """Return the scene inventory."""
+        return self._scene
+
+    def block(self, name: str) -> BlockSpec:
+        """Return the BlockSpec of a block name."""
+        return self._blocks[name]
+
+    def footprint(self, name: str) -> float:
+        """Radius of an object's footprint on the table, m."""
+        if name == 'bowl':
+            return self._scene.bowl_inner_radius + 0.01
+        if name == 'towel':
+            return 0.5 * math.hypot(*self._scene.towel_size)
+        return self._blocks[name].size / math.sqrt(2)
+
+    def resting_z(self, name: str) -> float:
+        """Height of an object's body origin when it rests on the table, m."""
+        if name in ('bowl', 'towel'):
+            return TABLE_TOP_Z
+        return TABLE_TOP_Z + self._blocks[name].size / 2
+
+    def _pick_blocks(self, rng: np.random.Generator, count: int) -> Tuple[str, ...]:
+        """Blocks of ``count`` different colours, each in a random size."""
+        by_color: Dict[str, list] = {}
+        for block in self._scene.blocks:
+            by_color.setdefault(block.color, []).append(block.name)
+        colors = sorted(by_color)
+        if count > len(colors):
+            raise ValueError(f'task {self.name!r} needs {count} block colours, the scene '
+                             f'has {len(colors)}')
+        chosen = rng.choice(len(colors), size=count, replace=False)
+        return tuple(by_color[colors[c]][rng.integers(len(by_color[colors[c]]))]
+                     for c in chosen)
+
+    def _place(self, rng: np.random.Generator, names: Sequence[str],
+               fixed: Sequence[Tuple[float, float, float]] = ()) -> Tuple[Placement, ...]:
+        """Non-overlapping random placements in WORKSPACE.
+
+        ``fixed`` holds (x, y, radius) discs that must stay clear (e.g. a marker).
+        """
+        (x0, x1), (y0, y1) = WORKSPACE
+        taken = list(fixed)
+        placements = []
+        for name in names:
+            radius = self.footprint(name)
+            for _ in range(_MAX_TRIES):
+                x = rng.uniform(x0, x1)
+                y = rng.uniform(y0, y1)
+                if all(math.hypot(x - tx, y - ty) >= radius + tr + _CLEARANCE
+                       for tx, ty, tr in taken):
+                    break
+            else:
+                raise RuntimeError(f'could not place {name!r} without overlap')
+            yaw = float(rng.uniform(-math.pi / 4, math.pi / 4))
+            taken.append((x, y, radius))
+            placements.append(Placement(name, float(x), float(y), self.resting_z(name), yaw))
+        return tuple(placements)
+
+    def _instruction(self, rng: np.random.Generator, **names: str) -> str:
+        template = self.templates[int(rng.integers(len(self.templates)))]
+        return template.format(**{k: v.split('_')[0] for k, v in names.items()})
+
+    def sample(self, rng: np.random.Generator) -> TaskEpisode:
+        """Draw one episode (objects, placements, instruction)."""
+        raise NotImplementedError
+
+    def success(self, episode: TaskEpisode, state: SimState) -> bool:
+        """Whether the instruction is fulfilled in ``state``."""
+        raise NotImplementedError
+
+    def _on_table(self, name: str, state: SimState, tolerance: float = 0.01) -> bool:
+        return abs(state.objects[name][2] - self.resting_z(name)) < tolerance
+
+    def evaluate(self, episode: TaskEpisode, state: SimState) -> TaskEvaluation:
+        """Success and instruction-following checks of ``state``."""
+        target_moved = state.displacement(episode.target) > MOVED_THRESHOLD
+        moved = tuple(name for name in episode.distractors
+                      if state.displacement(name) > MOVED_THRESHOLD)
+        return TaskEvaluation(success=bool(self.success(episode, state)),
+                              instruction_followed=bool(target_moved and not moved),
+                              target_moved=bool(target_moved), moved_distractors=moved)
+
+    def instruction_followed(self, episode: TaskEpisode, state: SimState) -> bool:
+        """Return whether the instructed object moved and no distractor did."""
+        return self.evaluate(episode, state).instruction_followed
+
+
+class PickPlaceTask(Task):
+    """Put one block into the bowl (two distractor blocks)."""
+
+    name = 'pick_place'
+    templates = ('put the {target} block in the bowl',
+                 'place the {target} block into the bowl',
+                 'pick up the {target} block and put it in the bowl')
+
+    def sample(self, rng: np.random.Generator) -> TaskEpisode:
+        """Draw the blocks, their placements around the bowl and the instruction."""
+        blocks = self._pick_blocks(rng, 3)
+        placements = self._place(rng, ('bowl',) + blocks)
+        return TaskEpisode(self.name, self._instruction(rng, target=blocks[0]), blocks[0],
+                           'bowl', blocks[1:], placements)
+
+    def success(self, episode: TaskEpisode, state: SimState) -> bool:
+        """Return whether the target's centre is inside the bowl, below the rim, not held."""
+        block = state.objects[episode.target]
+        bowl = state.objects['bowl']
+        inside = math.hypot(*(block[:2] - bowl[:2])) < self._scene.bowl_inner_radius - 0.01
+        below_rim = bowl[2] < block[2] < bowl[2] + self._scene.bowl_height
+        return inside and below_rim and episode.target not in state.held
+
+
+class StackTask(Task):
+    """Stack one block on another (one distractor block)."""
+
+    name = 'stack'
+    templates = ('stack the {target} block on the {goal} block',
+                 'put the {target} block on top of the {goal} block',
+                 'place the {target} block on the {goal} block')
+
+    def sample(self, rng: np.random.Generator) -> TaskEpisode:
+        """Draw the blocks (the base is never smaller than the top) and placements."""
+        blocks = list(self._pick_blocks(rng, 3))
+        top, base = blocks[0], blocks[1]
+        if self.block(top).size > self.block(base).size:
+            top, base = base, top
+        placements = self._place(rng, (top, base, blocks[2]))
+        instruction = self._instruction(rng, target=top, goal=base)
+        return TaskEpisode(self.name, instruction, top, base, (blocks[2],), placements)
+
+    def success(self, episode: TaskEpisode, state: SimState) -> bool:
+        """Return whether the target rests centred on the base block (on the table)."""
+        top = state.objects[episode.target]
+        base = state.objects[episode.goal]
+        top_size = self.block(episode.target).size
+        base_size = self.block(episode.goal).size
+        centred = math.hypot(*(top[:2] - base[:2])) < 0.5 * base_size
+        height = abs(top[2] - base[2] - 0.5 * (top_size + base_size)) < 0.012
+        return (centred and height and self._on_table(episode.goal, state)
+                and episode.target not in state.held)
+
+
+class PushToRegionTask(Task):
+    """Push one block onto the square marker (one distractor block)."""
+
+    name = 'push_to_region'
+    templates = ('push the {target} block onto the orange square',
+                 'slide the {target} block into the orange square',
+                 'move the {target} block onto the orange square')
+    push_distance = (0.12, 0.18)
+    """Distance from the block to the marker centre at the start, m."""
+
+    def sample(self, rng: np.random.Generator) -> TaskEpisode:
+        """Draw the marker, the block at a push distance from it, a distractor."""
+        blocks = self._pick_blocks(rng, 2)
+        target = blocks[0]
+        (x0, x1), (y0, y1) = WORKSPACE
+        half = self._scene.region_size / 2
+        for _ in range(_MAX_TRIES):
+            center = rng.uniform([x0 + half, y0 + half], [x1 - half, y1 - half])
+            angle = rng.uniform(-math.pi, math.pi)
+            distance = rng.uniform(*self.push_distance)
+            start = center + distance * np.array([math.cos(angle), math.sin(angle)])
+            # Room behind the block for the fingers (8 cm), inside the workspace.
+            pusher = start + 0.08 * np.array([math.cos(angle), math.sin(angle)])
+            if x0 <= start[0] <= x1 and y0 <= start[1] <= y1 and (
+                    x0 - 0.05 <= pusher[0] <= x1 + 0.05 and y0 - 0.05 <= pusher[1] <= y1 + 0.05):
+                break
+        else:
+            raise RuntimeError('could not place the push target')
+        yaw = float(rng.uniform(-math.pi / 4, math.pi / 4))
+        target_placement = Placement(target, float(start[0]), float(start[1]),
+                                     self.resting_z(target), yaw)
+        # Keep the distractor clear of the marker, the block and the push corridor.
+        corridor = [(float(p[0]), float(p[1]), 0.06)
+                    for p in np.linspace(pusher, center, 6)]
+        fixed = corridor + [(float(center[0]), float(center[1]), half * math.sqrt(2))]
+        distractor = self._place(rng, blocks[1:], fixed=fixed)
+        instruction = self._instruction(rng, target=target)
+        return TaskEpisode(self.name, instruction, target, 'region', blocks[1:],
+                           (target_placement,) + distractor,
+                           region_center=(float(center[0]), float(center[1])))
+
+    def success(self, episode: TaskEpisode, state: SimState) -> bool:
+        """Return whether the target's centre is on the marker, on the table, not held."""
+        block = state.objects[episode.target]
+        half = self._scene.region_size / 2
+        dx, dy = block[:2] - np.asarray(episode.region_center)
+        return (abs(dx) < half and abs(dy) < half and self._on_table(episode.target, state)
+                and episode.target not in state.held)
+
+
+class PlaceOnTowelTask(Task):
+    """Put one block on the towel (two distractor blocks)."""
+
+    name = 'place_on_towel'
+    templates = ('put the {target} block on the towel',
+                 'place the {target} block onto the towel')
+
+    def sample(self, rng: np.random.Generator) -> TaskEpisode:
+        """Draw the blocks and placements around the towel."""
+        blocks = self._pick_blocks(rng, 3)
+        placements = self._place(rng, ('towel',) + blocks)
+        return TaskEpisode(self.name, self._instruction(rng, target=blocks[0]), blocks[0],
+                           'towel', blocks[1:], placements)
+
+    def success(self, episode: TaskEpisode, state: SimState) -> bool:
+        """Return whether the target rests on the towel (centre over it), not held."""
+        block = state.objects[episode.target]
+        towel = state.objects['towel']
+        yaw = _yaw(towel[3:7])
+        offset = block[:2] - towel[:2]
+        local = np.array([[math.cos(yaw), math.sin(yaw)], [-math.sin(yaw), math.cos(yaw)]]
+                         ) @ offset
+        half = np.asarray(self._scene.towel_size) / 2
+        over = bool(np.all(np.abs(local) < half))
+        resting = abs(block[2] - towel[2] - 0.004 - self.block(episode.target).size / 2) < 0.01
+        return over and resting and episode.target not in state.held
+
+
+TASKS: Mapping[str, type] = MappingProxyType({
+    task.name: task for task in (PickPlaceTask, StackTask, PushToRegionTask,
+                                 PlaceOnTowelTask)})
+"""Task classes by name."""
+
+TASK_NAMES = tuple(sorted(TASKS))
+"""Names of the tasks."""
+
+
+def check_task_name(name: str) -> str:
+    """Return ``name`` if it is a task; raise ValueError naming the closest task otherwise."""
+    if isinstance(name, str) and name in TASKS:
+        return name
+    close = difflib.get_close_matches(str(name), TASK_NAMES, n=1)
+    hint = f'; did you mean {close[0]!r}?' if close else ''
+    raise ValueError(f'unknown task {name!r}{hint} (choices: {", ".join(TASK_NAMES)})')
+
+
+def make_task(name: str, scene: SceneSpec) -> Task:
+    """Build the task called ``name`` for a scene inventory."""
+    return TASKS[check_task_name(name)](scene)
