@@ -5,7 +5,7 @@ import sys
 from typing import Optional, Sequence
 
 from ctrl_world_ros import __version__
-from ctrl_world_ros.cli import model
+from ctrl_world_ros.cli import adapter, model
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -15,6 +15,7 @@ def build_parser() -> argparse.ArgumentParser:
         description='Ctrl-World virtual DROID robot: tools around the world model.')
     parser.add_argument('--version', action='version', version=f'%(prog)s {__version__}')
     groups = parser.add_subparsers(dest='group', required=True, metavar='COMMAND')
+    adapter.add_parser(groups)
     model.add_parser(groups)
     return parser
 

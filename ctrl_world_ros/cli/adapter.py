@@ -1,0 +1,146 @@
+"""``ctrl-world adapter``: evaluate and fit joint-velocity -> joint-position adapters.
+
+``ctrl-world adapter eval --episodes FILE... [--adapter NAME[:PATH]]...`` prints one
+JSON object with the FK check and each adapter's chunk errors; ``ctrl-world adapter
+fit --kind {tracking,mlp} --episodes FILE... --out PATH`` fits one and saves it.
+"""
+
+import argparse
+import json
+from typing import Dict, Tuple
+
+from ctrl_world_ros.data.droid_annotation import load_droid_episodes
+from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
+from ctrl_world_ros.robot.adapters.evaluation import evaluate_adapters
+from ctrl_world_ros.robot.adapters.mlp import MLPConfig, MLPTrainConfig, train_mlp
+from ctrl_world_ros.robot.adapters.registry import (load_adapter, parse_spec,
+                                                    shipped_adapter_names)
+from ctrl_world_ros.robot.adapters.tracking import (fit_tracking_heads,
+                                                    fit_tracking_with_holdout,
+                                                    TrackingAdapter, TrackingFitConfig)
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``adapter`` command group to the ``ctrl-world`` subparsers."""
+    parser = subparsers.add_parser(
+        'adapter', help='evaluate or fit joint-velocity -> joint-position adapters',
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
+
+    evaluate = commands.add_parser(
+        'eval', help='score adapters on DROID episodes (prints one JSON object)',
+        description='Score adapters over 15-step chunks (every 5th start step) of DROID '
+                    'annotation files; print one JSON object on stdout.')
+    evaluate.add_argument('--episodes', nargs='+', required=True, metavar='FILE',
+                          help='DROID annotation JSON files (droid_subset layout)')
+    evaluate.add_argument('--adapter', action='append', default=None, metavar='NAME[:PATH]',
+                          help='an adapter spec: naive, tracking[:PATH], mlp[:PATH], '
+                               'official:PATH; repeat for several (default: naive and '
+                               'every adapter shipped in the package)')
+    evaluate.set_defaults(handler=run_eval)
+
+    fit = commands.add_parser(
+        'fit', help='fit a tracking model or train an MLP adapter and save it',
+        description='Fit an adapter on DROID annotation files and save it; prints a '
+                    'one-line JSON summary (training and held-out joint error, rad).')
+    fit.add_argument('--kind', choices=('tracking', 'mlp'), required=True,
+                     help='what to fit')
+    fit.add_argument('--episodes', nargs='+', required=True, metavar='FILE',
+                     help='DROID annotation JSON files to fit on')
+    fit.add_argument('--out', required=True, metavar='PATH',
+                     help='output file (.json for tracking, .safetensors for mlp)')
+    fit.add_argument('--seed', type=int, default=0, help='training seed (mlp)')
+    fit.add_argument('--epochs', type=int, default=MLPTrainConfig.epochs,
+                     help='training epochs (mlp)')
+    fit.add_argument('--hidden', type=int, default=MLPConfig.hidden,
+                     help='hidden width (mlp)')
+    fit.add_argument('--batch-size', type=int, default=MLPTrainConfig.batch_size,
+                     help='chunks per step (mlp)')
+    fit.add_argument('--learning-rate', type=float, default=MLPTrainConfig.learning_rate,
+                     help='peak learning rate (mlp)')
+    fit.add_argument('--weight-decay', type=float, default=MLPTrainConfig.weight_decay,
+                     help='AdamW weight decay (mlp)')
+    fit.add_argument('--no-mirror', action='store_true',
+                     help='do not add mirrored chunks (mlp)')
+    fit.add_argument('--no-residual', action='store_true',
+                     help='predict deltas from q0, not residuals of a tracking model (mlp)')
+    fit.add_argument('--tracking', default=None, metavar='SPEC',
+                     help='tracking base model of a residual mlp, e.g. tracking or '
+                          'tracking:PATH (default: fit one on the same episodes); its '
+                          'structure is refit on the episode heads for the held-out run')
+    fit.add_argument('--max-iterations', type=int, default=TrackingFitConfig.max_iterations,
+                     help='L-BFGS iterations per tracking fit')
+    fit.add_argument('--selection', choices=('episodes', 'tail'),
+                     default=TrackingFitConfig.selection,
+                     help='how tracking structures are compared: leave-one-episode-out '
+                          'or episode tails')
+    fit.add_argument('--holdout-fraction', type=float,
+                     default=TrackingFitConfig.holdout_fraction,
+                     help='tail of each episode held out to select and score')
+    fit.add_argument('--quiet', action='store_true', help='no progress bar')
+    fit.set_defaults(handler=run_fit)
+    return parser
+
+
+def _named_adapters(specs) -> Dict[str, JointVelocityAdapter]:
+    """Load each spec; keyed by adapter name, or by the whole spec on a repeated name."""
+    names = [parse_spec(spec)[0] for spec in specs]
+    adapters = {}
+    for spec, name in zip(specs, names):
+        key = name if names.count(name) == 1 else spec
+        adapters[key] = load_adapter(spec)
+    return adapters
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    """Handle ``adapter eval``: print the JSON report; return the exit code."""
+    specs = args.adapter or ['naive', *shipped_adapter_names()]
+    adapters = _named_adapters(specs)
+    episodes = load_droid_episodes(args.episodes)
+    print(json.dumps(evaluate_adapters(episodes, adapters)))
+    return 0
+
+
+def _fit_config(args: argparse.Namespace) -> TrackingFitConfig:
+    return TrackingFitConfig(selection=args.selection, holdout_fraction=args.holdout_fraction,
+                             max_iterations=args.max_iterations)
+
+
+def _base_models(args: argparse.Namespace,
+                 episodes: list) -> Tuple[TrackingAdapter, TrackingAdapter]:
+    """Return the residual MLP's tracking model and its refit on the episode heads."""
+    if args.tracking is None:
+        return fit_tracking_with_holdout(episodes, _fit_config(args))
+    tracking = load_adapter(args.tracking)
+    if not isinstance(tracking, TrackingAdapter):
+        raise ValueError(f'--tracking must name a tracking adapter, got {args.tracking!r}')
+    return tracking, fit_tracking_heads(episodes, tracking.config, _fit_config(args))
+
+
+def run_fit(args: argparse.Namespace) -> int:
+    """Handle ``adapter fit``: fit, save, print a one-line JSON summary."""
+    episodes = load_droid_episodes(args.episodes)
+    if args.kind == 'tracking':
+        adapter = fit_tracking_with_holdout(episodes, _fit_config(args))[0]
+    else:
+        tracking = heldout_tracking = None
+        if not args.no_residual:
+            tracking, heldout_tracking = _base_models(args, episodes)
+        config = MLPConfig(hidden=args.hidden, residual=not args.no_residual)
+        train = MLPTrainConfig(epochs=args.epochs, batch_size=args.batch_size,
+                               learning_rate=args.learning_rate,
+                               weight_decay=args.weight_decay, seed=args.seed,
+                               mirror=not args.no_mirror,
+                               holdout_fraction=args.holdout_fraction,
+                               progress=not args.quiet)
+        adapter = train_mlp(episodes, config, train, tracking, heldout_tracking)
+    path = adapter.save(args.out)
+    summary = {
+        'kind': args.kind,
+        'out': str(path),
+        'episodes': len(episodes),
+        'train_joint_mae_rad': adapter.metadata.get('train_joint_mae_rad'),
+        'heldout_joint_mae_rad': adapter.metadata.get('heldout_joint_mae_rad'),
+    }
+    print(json.dumps(summary))
+    return 0

@@ -1,0 +1,127 @@
+"""Scoring adapters on DROID episodes: joint and flange-position errors over chunks.
+
+Chunks are 15 steps long and start at every 5th step s with s + 15 <= T - 1
+(``q0 = q[s]``, ``v[s:s+15]``, targets ``q[s+1:s+16]``). ``joint_mae_rad`` is the mean
+absolute joint error over all chunks, steps and joints; ``ee_position_mae_m`` the
+mean Euclidean error of the flange position (forward kinematics of predicted and
+measured joints).
+"""
+
+from dataclasses import asdict, dataclass
+from typing import Dict, Mapping, Optional, Sequence
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ctrl_world_ros.data.droid_annotation import DroidEpisode
+from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
+from ctrl_world_ros.robot.adapters.chunks import ChunkSet, extract_chunks
+from ctrl_world_ros.robot.kinematics import ForwardKinematics
+
+
+@dataclass(frozen=True)
+class AdapterScore:
+    """Errors of one adapter over a set of chunks.
+
+    Attributes:
+        joint_mae_rad: mean absolute joint error, rad.
+        ee_position_mae_m: mean Euclidean flange-position error, m.
+
+    """
+
+    joint_mae_rad: float
+    ee_position_mae_m: float
+
+
+@dataclass(frozen=True)
+class FkConsistency:
+    """How well forward kinematics of the measured joints matches the recorded pose.
+
+    Attributes:
+        max_position_error_m: largest flange-position difference, m.
+        max_rotation_error_rad: largest geodesic angle between the orientations, rad.
+
+    """
+
+    max_position_error_m: float
+    max_rotation_error_rad: float
+
+
+def joint_mae(adapter: JointVelocityAdapter, chunks: ChunkSet) -> float:
+    """Mean absolute joint error, rad, of ``adapter`` over ``chunks``.
+
+    Raises:
+        ValueError: ``chunks`` is empty.
+
+    """
+    if len(chunks) == 0:
+        raise ValueError('no chunk to evaluate on')
+    predicted = adapter.predict(chunks.q0, chunks.velocities)
+    return float(np.mean(np.abs(predicted - chunks.targets)))
+
+
+def score_adapter(adapter: JointVelocityAdapter, chunks: ChunkSet,
+                  fk: Optional[ForwardKinematics] = None) -> AdapterScore:
+    """Joint and flange-position errors of ``adapter`` over ``chunks``.
+
+    Raises:
+        ValueError: ``chunks`` is empty.
+
+    """
+    if len(chunks) == 0:
+        raise ValueError('no chunk to evaluate on')
+    fk = fk or ForwardKinematics()
+    predicted = adapter.predict(chunks.q0, chunks.velocities)
+    joint = float(np.mean(np.abs(predicted - chunks.targets)))
+    ee_predicted = fk.flange_pose_numpy(predicted)[..., :3]
+    ee_measured = fk.flange_pose_numpy(chunks.targets)[..., :3]
+    ee = float(np.mean(np.linalg.norm(ee_predicted - ee_measured, axis=-1)))
+    return AdapterScore(joint_mae_rad=joint, ee_position_mae_m=ee)
+
+
+def fk_consistency(episodes: Sequence[DroidEpisode],
+                   fk: Optional[ForwardKinematics] = None) -> FkConsistency:
+    """Compare FK of the measured joints with the recorded ``cartesian_position``.
+
+    All steps of all episodes; rotations compared as the geodesic angle of
+    ``R_fk^T R_recorded`` (recorded euler angles in scipy's 'xyz' convention).
+    """
+    fk = fk or ForwardKinematics()
+    position, rotation = 0.0, 0.0
+    for episode in episodes:
+        matrix = fk.flange_matrix(episode.joint_position).detach().cpu().numpy()
+        recorded = episode.cartesian_position
+        position = max(position, float(np.max(np.linalg.norm(
+            matrix[:, :3, 3] - recorded[:, :3], axis=-1))))
+        relative = Rotation.from_matrix(matrix[:, :3, :3]).inv() * \
+            Rotation.from_euler('xyz', recorded[:, 3:])
+        rotation = max(rotation, float(np.max(relative.magnitude())))
+    return FkConsistency(max_position_error_m=position, max_rotation_error_rad=rotation)
+
+
+def evaluate_adapters(episodes: Sequence[DroidEpisode],
+                      adapters: Mapping[str, JointVelocityAdapter],
+                      fk: Optional[ForwardKinematics] = None) -> Dict[str, object]:
+    """Build the report of ``ctrl-world adapter eval``: FK check and adapter scores.
+
+    Returns:
+        ``{'fk': {...}, 'adapters': {name: {'joint_mae_rad', 'ee_position_mae_m'}},
+        'episodes': N, 'chunks': M}`` (plain floats and ints, JSON-ready).
+
+    Raises:
+        ValueError: no episode, or no 15-step chunk in the episodes.
+
+    """
+    if not episodes:
+        raise ValueError('no episode to evaluate on')
+    fk = fk or ForwardKinematics()
+    chunks = extract_chunks(episodes)
+    if len(chunks) == 0:
+        raise ValueError('the episodes are too short for a 15-step chunk')
+    return {
+        'fk': asdict(fk_consistency(episodes, fk)),
+        'adapters': {name: asdict(score_adapter(adapter, chunks, fk))
+                     for name, adapter in adapters.items()},
+        'episodes': len(episodes),
+        'chunks': len(chunks),
+    }

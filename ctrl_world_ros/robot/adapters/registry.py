@@ -1,0 +1,93 @@
+"""Adapters by name: ``NAME`` or ``NAME:PATH`` specs, and the fitted ones shipped here."""
+
+import difflib
+from importlib import resources
+from typing import Callable, Mapping, Optional, Tuple
+
+from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
+from ctrl_world_ros.robot.adapters.mlp import MLPAdapter
+from ctrl_world_ros.robot.adapters.naive import NaiveAdapter
+from ctrl_world_ros.robot.adapters.official import OfficialAdapter
+from ctrl_world_ros.robot.adapters.tracking import TrackingAdapter
+
+ASSETS_PACKAGE = 'ctrl_world_ros.robot'
+"""Package whose ``assets/`` folder holds the shipped adapter files."""
+
+SHIPPED_FILES: Mapping[str, str] = {
+    'tracking': 'tracking_adapter.json',
+    'mlp': 'mlp_adapter.safetensors',
+}
+"""Shipped adapter name -> file name in ``ctrl_world_ros/robot/assets``."""
+
+_LOADERS: Mapping[str, Callable[[str], JointVelocityAdapter]] = {
+    'tracking': TrackingAdapter.load,
+    'mlp': MLPAdapter.load,
+    'official': OfficialAdapter.from_path,
+}
+
+ADAPTER_NAMES: Tuple[str, ...] = ('naive', 'tracking', 'mlp', 'official')
+"""Every adapter kind ``load_adapter`` knows."""
+
+
+def parse_spec(spec: str) -> Tuple[str, Optional[str]]:
+    """Split ``NAME`` or ``NAME:PATH`` into (name, path or None).
+
+    Raises:
+        ValueError: an empty spec, an empty path, or an unknown name (the message
+            suggests the closest known name).
+
+    """
+    if not isinstance(spec, str) or not spec.strip():
+        raise ValueError(f'empty adapter spec {spec!r}; expected NAME or NAME:PATH with '
+                         f'NAME one of {", ".join(ADAPTER_NAMES)}')
+    name, sep, path = spec.partition(':')
+    name = name.strip()
+    if name not in ADAPTER_NAMES:
+        close = difflib.get_close_matches(name, ADAPTER_NAMES, n=1)
+        hint = f'; did you mean {close[0]!r}?' if close else ''
+        raise ValueError(f'unknown adapter {name!r} (known: {", ".join(ADAPTER_NAMES)})'
+                         f'{hint}')
+    if sep and not path:
+        raise ValueError(f'adapter spec {spec!r} has an empty path after the colon')
+    return name, (path if sep else None)
+
+
+def shipped_adapter_names() -> Tuple[str, ...]:
+    """Names of the fitted adapters shipped in the package (``tracking``, ``mlp``)."""
+    assets = resources.files(ASSETS_PACKAGE) / 'assets'
+    return tuple(name for name, file in SHIPPED_FILES.items() if (assets / file).is_file())
+
+
+def _load_shipped(name: str) -> JointVelocityAdapter:
+    asset = resources.files(ASSETS_PACKAGE) / 'assets' / SHIPPED_FILES[name]
+    if not asset.is_file():
+        raise FileNotFoundError(f'the shipped {name} adapter ({SHIPPED_FILES[name]}) is '
+                                'missing from ctrl_world_ros/robot/assets')
+    with resources.as_file(asset) as path:
+        return _LOADERS[name](str(path))
+
+
+def load_adapter(spec: str) -> JointVelocityAdapter:
+    """Build the adapter of ``spec``.
+
+    ``spec`` is ``naive``, ``tracking[:PATH]``, ``mlp[:PATH]`` or ``official:PATH``;
+    ``tracking`` and ``mlp`` without a path load the parameters shipped in the
+    package (fit on the DROID train samples).
+
+    Raises:
+        ValueError: an unknown name (closest name suggested), ``naive`` with a path,
+            ``official`` without one, or a file that is not a valid adapter.
+        FileNotFoundError: no file at PATH.
+
+    """
+    name, path = parse_spec(spec)
+    if name == 'naive':
+        if path is not None:
+            raise ValueError(f'the naive adapter takes no file, got {spec!r}')
+        return NaiveAdapter()
+    if path is None:
+        if name not in SHIPPED_FILES:
+            raise ValueError(f'the {name} adapter needs a file: {name}:PATH (e.g. '
+                             f'official:.../model2_15_9.pth)')
+        return _load_shipped(name)
+    return _LOADERS[name](path)
