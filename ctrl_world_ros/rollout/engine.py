@@ -1,0 +1,240 @@
+"""The imagination engine: joint-velocity chunks in, predicted frames and joint states out.
+
+One ``step`` turns up to 15 commands (1 s at 15 Hz) into 15 control steps of imagined
+observations: adapter (joint velocities -> joint positions) -> forward kinematics ->
+poses at the model's frame times -> history selection from the frame memory -> world-model
+prediction -> decoded images for every control step (hold or interpolate between
+predicted frames). Plain torch/numpy: no ROS.
+"""
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+import torch
+
+from ctrl_world_ros.model.sampler import get_sampler_preset, SamplerConfig
+from ctrl_world_ros.model.world_model import CtrlWorldModel
+from ctrl_world_ros.robot.actions import CONTROL_HZ
+from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
+from ctrl_world_ros.robot.kinematics import ForwardKinematics
+from ctrl_world_ros.rollout.chunking import ChunkConfig, frame_schedule, pad_chunk
+from ctrl_world_ros.rollout.history import HistoryConfig, select_history
+from ctrl_world_ros.rollout.initial_observation import InitialObservation
+from ctrl_world_ros.rollout.memory import FrameMemory, MemoryEntry
+from ctrl_world_ros.rollout.predictor import predict_future_latents
+
+
+@dataclass(frozen=True)
+class ImaginationConfig:
+    """Settings of the imagination engine.
+
+    Attributes:
+        sampler: diffusion sampler settings (steps, guidance).
+        history: how the k history frames are chosen (k must equal the model's).
+        chunk_steps: control steps per chunk (15 = 1 s at 15 Hz).
+        steps_per_frame: control steps between model frames (3 = 5 Hz).
+        frame_fill: 'hold' or 'interpolate' for the steps between predicted frames.
+        memory_capacity: frames kept for history selection (the first is pinned).
+
+    """
+
+    sampler: SamplerConfig = field(default_factory=lambda: get_sampler_preset('fast'))
+    history: HistoryConfig = field(default_factory=HistoryConfig)
+    chunk_steps: int = 15
+    steps_per_frame: int = 3
+    frame_fill: str = 'hold'
+    memory_capacity: int = 512
+
+    def __post_init__(self):
+        if self.memory_capacity < 2:
+            raise ValueError(f'memory_capacity must be >= 2, got {self.memory_capacity!r}')
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """The imagined robot at one control step.
+
+    Attributes:
+        joint_position: [7] rad.
+        joint_velocity: [7] rad/s.
+        gripper_position: 0 open .. 1 closed.
+        pose: [7] flange xyz (m), euler xyz (rad), gripper.
+        step: control steps since the episode started.
+
+    """
+
+    joint_position: np.ndarray
+    joint_velocity: np.ndarray
+    gripper_position: float
+    pose: np.ndarray
+    step: int
+
+
+@dataclass(frozen=True)
+class ChunkPrediction:
+    """The imagined observations of the N valid steps of one chunk.
+
+    Attributes:
+        images: [N, V, H, W, 3] uint8 RGB.
+        joint_position: [N, 7] rad.
+        joint_velocity: [N, 7] rad/s.
+        gripper_position: [N], 0 open .. 1 closed.
+        pose: [N, 7] flange xyz (m), euler xyz (rad), gripper.
+        steps: [N] control step of each row since the episode started (first = 1).
+
+    """
+
+    images: np.ndarray
+    joint_position: np.ndarray
+    joint_velocity: np.ndarray
+    gripper_position: np.ndarray
+    pose: np.ndarray
+    steps: np.ndarray
+
+    @property
+    def num_steps(self) -> int:
+        """Return N, the number of valid control steps."""
+        return int(self.steps.shape[0])
+
+
+class ImaginationEngine:
+    """Runs imagined episodes with a world model (one episode at a time)."""
+
+    def __init__(self, model: CtrlWorldModel, adapter: JointVelocityAdapter,
+                 kinematics: ForwardKinematics, config: ImaginationConfig = None):
+        config = config or ImaginationConfig()
+        model_config = model.config
+        if config.history.num_frames != model_config.num_history:
+            raise ValueError(f'history selects {config.history.num_frames} frames, the model '
+                             f'takes {model_config.num_history}')
+        self._model = model.eval()
+        self._adapter = adapter
+        self._kinematics = kinematics
+        self._config = config
+        self._chunk = ChunkConfig(
+            chunk_steps=config.chunk_steps, steps_per_frame=config.steps_per_frame,
+            num_future=model_config.num_future,
+            future_includes_current=model_config.future_includes_current,
+            frame_fill=config.frame_fill)
+        self._memory = FrameMemory(config.memory_capacity)
+        self._generator = torch.Generator(device='cpu')
+        self._state: Optional[RobotState] = None
+        self._image: Optional[np.ndarray] = None
+        self._text: Optional[torch.Tensor] = None
+        self._lower = kinematics.description.position_lower
+        self._upper = kinematics.description.position_upper
+
+    @property
+    def config(self) -> ImaginationConfig:
+        """Return the engine settings."""
+        return self._config
+
+    @property
+    def chunk_config(self) -> ChunkConfig:
+        """Return the chunk timing (derived from the settings and the model)."""
+        return self._chunk
+
+    @property
+    def state(self) -> RobotState:
+        """Return the imagined robot state after the last step."""
+        self._require_episode()
+        return self._state
+
+    @property
+    def image(self) -> np.ndarray:
+        """Return the latest imagined views, uint8 [V, H, W, 3]."""
+        self._require_episode()
+        return self._image
+
+    def reset(self, observation: InitialObservation, seed: int = 0) -> RobotState:
+        """Start a new episode from ``observation``; ``seed`` fixes all its randomness."""
+        model_config = self._model.config
+        if observation.num_views != model_config.num_views:
+            raise ValueError(f'the observation has {observation.num_views} views, the model '
+                             f'takes {model_config.num_views}')
+        observation = observation.resized(model_config.view_height, model_config.view_width)
+        self._generator.manual_seed(int(seed))
+        images = torch.from_numpy(observation.images).permute(0, 3, 1, 2)[None]
+        with torch.no_grad():
+            latent = self._model.encode_views(images.to(self._model.device))[0].float().cpu()
+        pose = self._pose(observation.joint_position[None],
+                          np.array([observation.gripper_position]))[0]
+        self._memory.clear()
+        self._memory.append(MemoryEntry(latent=latent, pose=pose, step=0))
+        self._text = None
+        if model_config.text.enabled and observation.instruction:
+            self._text = self._model.encode_text([observation.instruction])
+        self._image = observation.images
+        self._state = RobotState(observation.joint_position, np.zeros(7),
+                                 observation.gripper_position, pose, 0)
+        return self._state
+
+    def step(self, velocities: np.ndarray, gripper: np.ndarray) -> ChunkPrediction:
+        """Imagine one chunk of N <= chunk_steps commands; return its N valid steps.
+
+        Args:
+            velocities: [N, 7] DROID-normalised joint velocities (see robot/actions.py).
+            gripper: [N] gripper position commands, 0 open .. 1 closed.
+
+        """
+        self._require_episode()
+        chunk = pad_chunk(velocities, gripper, self._chunk)
+        state = self._state
+        joints = self._adapter.predict(state.joint_position, chunk.velocities)
+        joints = np.clip(joints, self._lower, self._upper)
+        grippers = np.clip(chunk.gripper, 0.0, 1.0)
+        poses = self._pose(joints, grippers)  # steps 1..chunk_steps
+
+        frame_steps = self._chunk.future_frame_steps()
+        all_poses = np.concatenate([state.pose[None], poses])  # index = step in chunk
+        future_poses = all_poses[frame_steps]
+        history = select_history(self._memory, self._config.history, future_poses)
+        model_poses = np.concatenate([np.stack([entry.pose for entry in history]),
+                                      future_poses])
+        latents = predict_future_latents(
+            self._model, self._config.sampler,
+            history=torch.stack([entry.latent for entry in history])[None].to(
+                self._model.device),
+            condition=self._memory.latest.latent[None].to(self._model.device),
+            poses=torch.from_numpy(model_poses)[None].float(),
+            generator=self._generator, text_embedding=self._text)
+        with torch.no_grad():
+            decoded = self._model.decode_views(latents)[0]  # [H, V, 3, h, w] in [0, 1]
+        predicted = (decoded.permute(0, 1, 3, 4, 2).cpu().numpy() * 255.0).round().astype(
+            np.uint8)
+
+        after_start = frame_steps > 0
+        keyframes = np.concatenate([self._image[None], predicted[after_start]])
+        count = chunk.num_valid
+        lower, upper, weight = frame_schedule(self._chunk, count)
+        blend = weight[:, None, None, None, None]
+        images = ((1.0 - blend) * keyframes[lower] + blend * keyframes[upper]).round().astype(
+            np.uint8)
+
+        base = state.step
+        latents = latents[0].float().cpu()
+        for index in np.flatnonzero(after_start):
+            if frame_steps[index] <= count:
+                self._memory.append(MemoryEntry(latent=latents[index],
+                                                pose=all_poses[frame_steps[index]],
+                                                step=base + int(frame_steps[index])))
+
+        positions = joints[:count]
+        previous = np.concatenate([state.joint_position[None], positions[:-1]])
+        velocities_rad = (positions - previous) * CONTROL_HZ
+        self._image = images[-1]
+        self._state = RobotState(positions[-1], velocities_rad[-1], float(grippers[count - 1]),
+                                 poses[count - 1], base + count)
+        return ChunkPrediction(images=images, joint_position=positions,
+                               joint_velocity=velocities_rad,
+                               gripper_position=grippers[:count], pose=poses[:count],
+                               steps=base + np.arange(1, count + 1))
+
+    def _pose(self, joints: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+        flange = self._kinematics.flange_pose_numpy(joints)
+        return np.concatenate([flange, np.asarray(gripper, dtype=np.float64)[:, None]], axis=1)
+
+    def _require_episode(self) -> None:
+        if self._state is None:
+            raise RuntimeError('no episode: call reset() with an initial observation first')

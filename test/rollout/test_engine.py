@@ -1,0 +1,112 @@
+import numpy as np
+import pytest
+import torch
+
+from ctrl_world_ros.model.config import get_config
+from ctrl_world_ros.model.sampler import get_sampler_preset, with_overrides
+from ctrl_world_ros.model.world_model import CtrlWorldModel
+from ctrl_world_ros.robot.adapters import load_adapter
+from ctrl_world_ros.robot.description import DROID_RESET_POSE
+from ctrl_world_ros.robot.kinematics import ForwardKinematics
+from ctrl_world_ros.rollout.engine import ImaginationConfig, ImaginationEngine
+from ctrl_world_ros.rollout.history import HistoryConfig
+from ctrl_world_ros.rollout.initial_observation import InitialObservation
+
+
+@pytest.fixture(scope='module')
+def model():
+    torch.manual_seed(0)
+    return CtrlWorldModel.from_config(get_config('tiny')).eval()
+
+
+@pytest.fixture(scope='module')
+def kinematics():
+    return ForwardKinematics()
+
+
+def _engine(model, kinematics, mode='stride', fill='hold'):
+    config = ImaginationConfig(
+        sampler=with_overrides(get_sampler_preset('fast'), steps=2),
+        history=HistoryConfig(mode=mode, indices=(0, -1)), frame_fill=fill)
+    return ImaginationEngine(model, load_adapter('naive'), kinematics, config)
+
+
+def _observation(height=32, width=48):
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 255, (3, height, width, 3), dtype=np.uint8)
+    return InitialObservation(images, DROID_RESET_POSE, 0.0, 'pick the block')
+
+
+def test_a_full_chunk_gives_fifteen_steps_of_every_output(model, kinematics):
+    engine = _engine(model, kinematics)
+    engine.reset(_observation())
+    velocities = np.tile([0.5, 0, 0, 0, 0, 0, 0], (15, 1))
+    prediction = engine.step(velocities, np.linspace(0, 1, 15))
+    config = model.config
+    assert prediction.images.shape == (15, 3, config.view_height, config.view_width, 3)
+    assert prediction.images.dtype == np.uint8
+    assert prediction.steps.tolist() == list(range(1, 16))
+    assert prediction.joint_position.shape == (15, 7) and prediction.pose.shape == (15, 7)
+    # naive adapter: joint 1 moves 0.2 * 0.5 rad per step; reported as rad/s at 15 Hz
+    assert np.allclose(np.diff(prediction.joint_position[:, 0]), 0.1)
+    assert np.allclose(prediction.joint_velocity[:, 0], 1.5)
+    assert np.allclose(prediction.gripper_position, np.linspace(0, 1, 15))
+    assert np.allclose(prediction.pose[:, :6],
+                       kinematics.flange_pose_numpy(prediction.joint_position))
+    assert engine.state.step == 15
+
+
+def test_short_chunks_return_only_their_valid_steps_and_time_advances(model, kinematics):
+    engine = _engine(model, kinematics)
+    engine.reset(_observation())
+    first = engine.step(np.zeros((4, 7)), np.zeros(4))
+    second = engine.step(np.zeros((15, 7)), np.zeros(15))
+    assert first.steps.tolist() == [1, 2, 3, 4]
+    assert second.steps.tolist() == list(range(5, 20))
+    with pytest.raises(ValueError, match='1 to 15'):
+        engine.step(np.zeros((16, 7)), np.zeros(16))
+
+
+def test_hold_shows_the_current_frame_until_the_first_prediction(model, kinematics):
+    engine = _engine(model, kinematics, fill='hold')
+    engine.reset(_observation())
+    initial = engine.image.copy()
+    prediction = engine.step(np.zeros((15, 7)), np.zeros(15))
+    assert np.array_equal(prediction.images[0], initial)
+    assert np.array_equal(prediction.images[1], initial)
+    assert np.array_equal(prediction.images[2], prediction.images[3])  # steps 3..5 hold
+    assert not np.array_equal(prediction.images[2], initial)
+
+
+def test_same_seed_same_episode_different_seed_different_images(model, kinematics):
+    results = []
+    for seed in (3, 3, 4):
+        engine = _engine(model, kinematics)
+        engine.reset(_observation(), seed=seed)
+        results.append(engine.step(np.zeros((15, 7)), np.zeros(15)).images)
+    assert np.array_equal(results[0], results[1])
+    assert not np.array_equal(results[0], results[2])
+
+
+@pytest.mark.parametrize('mode', ['stride', 'pose'])
+def test_both_history_modes_run_a_multi_chunk_episode(model, kinematics, mode):
+    engine = _engine(model, kinematics, mode=mode)
+    engine.reset(_observation())
+    for _ in range(3):
+        engine.step(np.full((15, 7), 0.1), np.zeros(15))
+    assert engine.state.step == 45
+
+
+def test_bad_inputs_are_refused(model, kinematics):
+    engine = _engine(model, kinematics)
+    with pytest.raises(RuntimeError, match='reset'):
+        engine.step(np.zeros((15, 7)), np.zeros(15))
+    engine.reset(_observation())
+    with pytest.raises(ValueError, match='NaN'):
+        engine.step(np.full((15, 7), np.nan), np.zeros(15))
+    two_views = InitialObservation(np.zeros((2, 8, 8, 3), np.uint8), np.zeros(7), 0.0)
+    with pytest.raises(ValueError, match='views'):
+        engine.reset(two_views)
+    with pytest.raises(ValueError, match='history'):
+        ImaginationEngine(model, load_adapter('naive'), kinematics,
+                          ImaginationConfig(history=HistoryConfig(indices=(0, -2, -1))))
