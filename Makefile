@@ -9,7 +9,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 ROS_DOMAIN_ID ?= $(shell echo $$(( $$$$ % 90 + 10 )))
 export ROS_DOMAIN_ID
 
-.PHONY: setup test lint clean
+.PHONY: setup test lint demo clean
 
 setup: $(STAMP)
 
@@ -21,6 +21,11 @@ test: $(STAMP)
 	$(PYTHON) -m pytest $(PYTEST_ARGS); rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo 'pytest collected no tests: that is a failure'; fi; \
 	  exit $$rc
+
+# The virtual robot on the shipped default model, driven by a scripted client for a few
+# seconds; records the episode and exports mp4 + contact sheet (paths are printed).
+demo: $(STAMP)
+	$(PYTHON) -m ctrl_world_ros.ros.demo $(DEMO_ARGS)
 
 lint: $(STAMP)
 	$(PYTHON) -m pytest test/test_flake8.py test/test_pep257.py

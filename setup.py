@@ -37,6 +37,8 @@ setup(
     entry_points={
         'console_scripts': [
             'ctrl-world = ctrl_world_ros.cli.main:main',
+            'world_model_node = ctrl_world_ros.ros.world_model_node:main',
+            'ctrl-world-demo = ctrl_world_ros.ros.demo:main',
         ],
     },
 )

@@ -1,0 +1,113 @@
+"""Record what the world-model node publishes and receives: one MCAP file per episode.
+
+Messages are serialised with ``rclpy.serialization.serialize_message`` and written as raw
+CDR bytes by :class:`ctrl_world_ros.bag.EpisodeWriter`, stamped with the episode's
+simulated time, so a file holds byte for byte the messages that went over the wire.
+Thread-safe: the node records from its executor threads and its prediction worker.
+"""
+
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+import threading
+from typing import Any, Dict, Optional, Sequence, Union
+
+from rclpy.serialization import serialize_message
+
+from ctrl_world_ros.bag.episode_metadata import EpisodeMetadata
+from ctrl_world_ros.bag.episode_writer import EpisodeSummary, EpisodeWriter
+from ctrl_world_ros.bag.qos import QosLike
+
+PathLike = Union[str, Path]
+
+
+@dataclass(frozen=True)
+class RecordedTopic:
+    """A topic written to every episode file.
+
+    Attributes:
+        name: the resolved topic name.
+        msg_type: 'pkg/msg/Type'.
+        qos: the offered QoS (a preset name or ``ctrl_world_ros.bag.qos.QosProfile``).
+
+    """
+
+    name: str
+    msg_type: str
+    qos: QosLike = 'reliable'
+
+
+def episode_file_name(index: int, moment: Optional[datetime] = None) -> str:
+    """Return 'episode_<UTC yyyymmddThhmmss>_<index:04d>.mcap'."""
+    moment = moment or datetime.now(timezone.utc)
+    return f'episode_{moment.strftime("%Y%m%dT%H%M%S")}_{index:04d}.mcap'
+
+
+class EpisodeRecorder:
+    """Writes the node's episodes into ``folder``, one file per episode."""
+
+    def __init__(self, folder: PathLike, topics: Sequence[RecordedTopic],
+                 attachments: Optional[Dict[str, bytes]] = None):
+        """Create ``folder`` if needed; ``attachments`` (name -> YAML bytes) go in every file."""
+        self._folder = Path(folder).expanduser()
+        self._folder.mkdir(parents=True, exist_ok=True)
+        self._topics = tuple(topics)
+        self._attachments = dict(attachments or {})
+        self._lock = threading.Lock()
+        self._writer: Optional[EpisodeWriter] = None
+
+    @property
+    def folder(self) -> Path:
+        """Return the recording folder."""
+        return self._folder
+
+    @property
+    def path(self) -> Optional[Path]:
+        """Return the file of the open episode (None between episodes)."""
+        with self._lock:
+            return self._writer.path if self._writer is not None else None
+
+    def start_episode(self, index: int, metadata: EpisodeMetadata) -> Path:
+        """Close any open episode, then start episode ``index``; return its file."""
+        self.close_episode()
+        name = episode_file_name(index)
+        path = self._folder / name
+        suffix = 1
+        while path.exists():
+            path = self._folder / name.replace('.mcap', f'_{suffix}.mcap')
+            suffix += 1
+        writer = EpisodeWriter(path, metadata)
+        try:
+            for topic in self._topics:
+                writer.register_topic(topic.name, topic.msg_type, topic.qos)
+            for attachment, data in self._attachments.items():
+                writer.add_attachment(attachment, 'application/yaml', data)
+        except BaseException:
+            writer.close()
+            raise
+        with self._lock:
+            self._writer = writer
+        return path
+
+    def record(self, topic: str, message: Any, time_ns: int) -> bool:
+        """Write one message at sim time ``time_ns``; return False when no episode is open."""
+        data = serialize_message(message)
+        with self._lock:
+            if self._writer is None:
+                return False
+            self._writer.write(topic, data, log_time_ns=max(int(time_ns), 0))
+            return True
+
+    def end_chunk(self) -> None:
+        """Push the messages of a finished chunk to disk (crash safety)."""
+        with self._lock:
+            if self._writer is not None:
+                self._writer.flush_chunk()
+
+    def close_episode(self, outcome: Optional[str] = None) -> Optional[EpisodeSummary]:
+        """Finish the open episode file (setting ``outcome`` if given); None if none open."""
+        with self._lock:
+            writer, self._writer = self._writer, None
+        if writer is None:
+            return None
+        return writer.close(outcome=outcome, labeller='world_model_node' if outcome else '')

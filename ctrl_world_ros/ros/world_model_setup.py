@@ -1,0 +1,242 @@
+"""Build what the world-model node runs from its settings (plain Python, no rclpy).
+
+The world model (a registered config with random weights, or a checkpoint folder), the
+imagination engine (sampler, history, adapter, forward kinematics) and the initial
+observation of every episode (a DROID annotation, an MCAP episode, image files, or a
+neutral grey scene). Every failure is a :class:`SetupError` whose message says what was
+asked for and what exists, so the node can print it and exit with a non-zero status.
+"""
+
+from dataclasses import dataclass
+import difflib
+import hashlib
+from pathlib import Path
+from typing import Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+
+from ctrl_world_ros.bag.episode_reader import EpisodeReader
+from ctrl_world_ros.bag.errors import BagError
+from ctrl_world_ros.bag.topics import IMAGE_TOPICS, JOINT_STATES
+from ctrl_world_ros.model.checkpoint import CONFIG_FILE, load_checkpoint, WEIGHTS_FILE
+from ctrl_world_ros.model.config import config_names
+from ctrl_world_ros.model.sampler import get_sampler_preset, with_overrides
+from ctrl_world_ros.model.world_model import CtrlWorldModel
+from ctrl_world_ros.robot.adapters import load_adapter
+from ctrl_world_ros.robot.description import (
+    DROID_RESET_POSE, finger_to_gripper, RobotDescription)
+from ctrl_world_ros.robot.kinematics import ForwardKinematics
+from ctrl_world_ros.rollout.engine import ImaginationConfig, ImaginationEngine
+from ctrl_world_ros.rollout.history import HistoryConfig
+from ctrl_world_ros.rollout.initial_observation import (
+    from_droid_episode, from_image_files, InitialObservation)
+from ctrl_world_ros.ros.node_config import TopicNames, WorldModelNodeConfig
+
+NEUTRAL_GREY = 128
+"""Pixel value of the neutral initial scene."""
+
+_FULL_HASH_LIMIT = 512 * 1024 * 1024
+_SAMPLE_BYTES = 64 * 1024 * 1024
+
+
+class SetupError(RuntimeError):
+    """The node cannot start: a bad model, device, adapter or initial observation."""
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """A world model ready to run.
+
+    Attributes:
+        model: the model (eval mode, on its device).
+        name: its config name.
+        source: the config name or the checkpoint folder it came from.
+        random_weights: True when built from a config name (untrained).
+        checkpoint_hash: hash of the weights file ('' for random weights).
+
+    """
+
+    model: CtrlWorldModel
+    name: str
+    source: str
+    random_weights: bool
+    checkpoint_hash: str
+
+
+def resolve_device(name: str) -> torch.device:
+    """Return the torch device ``name``, checking that it exists here."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError) as error:
+        raise SetupError(f'device {name!r} is not a torch device: {error}') from None
+    if device.type == 'cuda' and not torch.cuda.is_available():
+        raise SetupError(f'device {name!r} asked for, but torch sees no CUDA GPU here')
+    return device
+
+
+def weights_hash(path: Path) -> str:
+    """Return 'sha256:<hex>' of a weights file (sampled head + tail for files > 512 MiB)."""
+    digest = hashlib.sha256()
+    size = path.stat().st_size
+    with open(path, 'rb') as stream:
+        if size <= _FULL_HASH_LIMIT:
+            for block in iter(lambda: stream.read(1 << 20), b''):
+                digest.update(block)
+            return f'sha256:{digest.hexdigest()}'
+        digest.update(str(size).encode())
+        digest.update(stream.read(_SAMPLE_BYTES))
+        stream.seek(size - _SAMPLE_BYTES)
+        digest.update(stream.read(_SAMPLE_BYTES))
+    return f'sha256-sampled:{digest.hexdigest()}'
+
+
+def load_world_model(spec: str, device: str = 'cpu', seed: int = 0) -> LoadedModel:
+    """Load ``spec``: a checkpoint folder, or a config name built with random weights.
+
+    A folder holding ``config.json`` wins over a config name of the same name. Random
+    weights are drawn from ``seed`` without touching the global torch generator.
+    """
+    target = resolve_device(device)
+    folder = Path(spec).expanduser()
+    if (folder / CONFIG_FILE).is_file():
+        try:
+            model = load_checkpoint(folder, device=target)
+        except (OSError, ValueError) as error:
+            raise SetupError(f'model {spec!r}: cannot load the checkpoint folder: '
+                             f'{error}') from None
+        return LoadedModel(model, model.config.name, str(folder.resolve()), False,
+                           weights_hash(folder / WEIGHTS_FILE))
+    if spec in config_names():
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(seed))
+            model = CtrlWorldModel.from_config(spec)
+        return LoadedModel(model.to(target).eval(), spec, spec, True, '')
+    if folder.is_dir():
+        raise SetupError(f'model {spec!r} is a folder but not a checkpoint: it has no '
+                         f'{CONFIG_FILE} (expected {CONFIG_FILE} + {WEIGHTS_FILE})')
+    close = difflib.get_close_matches(spec, config_names(), n=1)
+    hint = f'; did you mean {close[0]!r}?' if close else ''
+    raise SetupError(f'unknown model {spec!r}: not a world-model config name (known: '
+                     f'{", ".join(config_names())}){hint} and no checkpoint folder at '
+                     f'{folder.resolve()}')
+
+
+def default_history_indices(num_history: int) -> Tuple[int, ...]:
+    """Return the stride-mode history indices for k frames.
+
+    The first frame, frames every 4 memory entries back, and the latest:
+    k = 6 gives the reference code's (0, -16, -12, -8, -4, -1); k = 2 gives (0, -1).
+    """
+    if num_history < 1:
+        raise ValueError(f'num_history must be >= 1, got {num_history!r}')
+    if num_history == 1:
+        return (-1,)
+    return (0,) + tuple(-4 * j for j in range(num_history - 2, 0, -1)) + (-1,)
+
+
+def robot_description(config: WorldModelNodeConfig) -> RobotDescription:
+    """Return the arm description of the settings."""
+    return RobotDescription(model=config.robot_model, joint_prefix=config.resolved_joint_prefix)
+
+
+def build_engine(config: WorldModelNodeConfig, model: CtrlWorldModel) -> ImaginationEngine:
+    """Return the imagination engine of the settings around ``model``."""
+    try:
+        sampler = get_sampler_preset(config.sampler_preset)
+        changes = {}
+        if config.steps:
+            changes['steps'] = config.steps
+        if config.guidance:
+            changes['max_guidance'] = config.guidance
+            changes['min_guidance'] = min(sampler.min_guidance, config.guidance)
+        sampler = with_overrides(sampler, **changes) if changes else sampler
+        history = HistoryConfig(mode=config.history_mode,
+                                indices=default_history_indices(model.config.num_history))
+        adapter = load_adapter(config.adapter)
+        kinematics = ForwardKinematics(robot_description(config), device='cpu')
+        return ImaginationEngine(model, adapter, kinematics, ImaginationConfig(
+            sampler=sampler, history=history, chunk_steps=config.chunk_steps,
+            frame_fill=config.frame_fill))
+    except (OSError, ValueError, KeyError) as error:
+        raise SetupError(f'cannot build the imagination engine: {error}') from None
+
+
+def neutral_observation(height: int, width: int, joints: Sequence[float] = (),
+                        gripper: float = 0.0, instruction: str = '') -> InitialObservation:
+    """Return mid-grey views at ``joints`` (default: the DROID reset pose)."""
+    images = np.full((3, height, width, 3), NEUTRAL_GREY, np.uint8)
+    position = np.asarray(joints, np.float64) if len(joints) else DROID_RESET_POSE.copy()
+    return InitialObservation(images, position, gripper, instruction, source='neutral')
+
+
+def observation_from_episode(path: Path, topics: TopicNames,
+                             description: RobotDescription) -> InitialObservation:
+    """Return the first images and joint state of an MCAP episode (this node's or rosbag2).
+
+    The image topics are the configured ones, or the default DROID names when the file
+    has not got those.
+    """
+    with EpisodeReader(path, require_episode=False) as reader:
+        known = reader.topics()
+        candidates = (tuple(topics.images), IMAGE_TOPICS)
+        names = next((c for c in candidates if all(t in known for t in c)), None)
+        if names is None:
+            images = sorted(t for t, info in known.items() if info.msg_type.endswith('Image'))
+            raise SetupError(f'{path}: no image topics {list(topics.images)} or '
+                             f'{list(IMAGE_TOPICS)}; it has {images}')
+        views = []
+        for name in names:
+            frames = reader.images(name).frames
+            if not len(frames):
+                raise SetupError(f'{path}: topic {name} has no images')
+            views.append(frames[0])
+        joint_topic = topics.joint_states if topics.joint_states in known else JOINT_STATES
+        if joint_topic not in known:
+            raise SetupError(f'{path}: no joint states on {topics.joint_states}')
+        arm = list(description.joint_names)
+        finger = description.gripper_joint_name
+        try:
+            series = reader.joint_states(joint_topic, joints=arm + [finger])
+            gripper = float(finger_to_gripper(series.positions[0, 7]))
+        except BagError:
+            series = reader.joint_states(joint_topic, joints=arm)
+            gripper = 0.0
+        if not len(series.positions):
+            raise SetupError(f'{path}: {joint_topic} has no messages')
+        instruction = reader.metadata.instruction if reader.metadata else ''
+    shapes = {view.shape for view in views}
+    if len(shapes) != 1:
+        raise SetupError(f'{path}: the first images differ in size: {sorted(shapes)}')
+    return InitialObservation(np.stack(views), series.positions[0, :7], gripper, instruction,
+                              source=f'mcap:{path}')
+
+
+def load_initial_observation(config: WorldModelNodeConfig, view_size: Tuple[int, int],
+                             description: RobotDescription
+                             ) -> Tuple[InitialObservation, Optional[str]]:
+    """Return the initial observation of the settings and a warning to log (or None)."""
+    source = config.initial_observation
+    try:
+        if source.lower().endswith('.json'):
+            observation = from_droid_episode(Path(source).expanduser(), config.initial_frame)
+        elif source.lower().endswith('.mcap'):
+            observation = observation_from_episode(Path(source).expanduser(), config.topics(),
+                                                   description)
+        elif config.initial_images:
+            joints = config.initial_joints or tuple(DROID_RESET_POSE)
+            observation = from_image_files(config.initial_images, joints,
+                                           config.initial_gripper)
+        else:
+            observation = neutral_observation(*view_size, config.initial_joints,
+                                              config.initial_gripper)
+            return observation, (
+                'no initial_observation or initial_images configured: episodes start from a '
+                'neutral grey scene at the given or DROID reset joints; the world model has '
+                'nothing real to imagine from')
+    except (OSError, ValueError, BagError) as error:
+        raise SetupError(f'cannot read the initial observation: {error}') from None
+    if observation.num_views != 3:
+        raise SetupError(f'the initial observation has {observation.num_views} views, the '
+                         'node needs 3 (exterior_1, exterior_2, wrist)')
+    return observation, None
