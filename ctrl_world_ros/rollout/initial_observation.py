@@ -100,23 +100,38 @@ def read_video_frame(path: PathLike, index: int) -> np.ndarray:
     return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
 
 
+def _per_frame_joints(data: dict, annotation: Path) -> np.ndarray:
+    """Return [F, 8] joints + gripper per video frame of a DROID-format annotation."""
+    if 'joints' in data:
+        joints = np.asarray(data['joints'], dtype=np.float64)
+    elif 'observation.state.joint_position' in data:
+        arm = np.asarray(data['observation.state.joint_position'], dtype=np.float64)[::3]
+        gripper = np.asarray(data['observation.state.gripper_position'],
+                             dtype=np.float64).reshape(-1)[::3]
+        joints = np.concatenate([arm, gripper[:, None]], axis=1)
+    else:
+        raise ValueError(f'{annotation}: no "joints" nor 15 Hz joint fields; not a '
+                         'DROID-format annotation')
+    if joints.ndim != 2 or joints.shape[1] != 8:
+        raise ValueError(f'{annotation}: joints must be [T, 8], got {joints.shape}')
+    return joints
+
+
 def from_droid_episode(annotation: PathLike, frame: int = 0) -> InitialObservation:
     """Read video frame ``frame`` of a DROID-format episode and its joints and gripper.
 
     ``annotation`` is ``<root>/annotation/<split>/<id>.json``; its ``videos[i].video_path``
     entries are relative to ``<root>``. The joints come from the per-frame ``joints``
-    field (7 joints + gripper, one row per video frame).
+    field (7 joints + gripper, one row per video frame) or, where it is absent, from the
+    15 Hz ``observation.state`` fields at every 3rd step (the 5 fps video rate).
     """
     annotation = Path(annotation)
     if not annotation.is_file():
         raise FileNotFoundError(f'no DROID annotation file at {annotation}')
     data = json.loads(annotation.read_text(encoding='utf-8'))
-    for key in ('videos', 'joints'):
-        if key not in data:
-            raise ValueError(f'{annotation}: no field {key!r}; not a DROID-format annotation')
-    joints = np.asarray(data['joints'], dtype=np.float64)
-    if joints.ndim != 2 or joints.shape[1] != 8:
-        raise ValueError(f'{annotation}: joints must be [T, 8], got {joints.shape}')
+    if 'videos' not in data:
+        raise ValueError(f'{annotation}: no field "videos"; not a DROID-format annotation')
+    joints = _per_frame_joints(data, annotation)
     if not 0 <= frame < len(joints):
         raise ValueError(f'{annotation}: frame {frame} outside 0..{len(joints) - 1}')
     root = annotation.parents[2]

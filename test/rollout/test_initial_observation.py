@@ -96,3 +96,13 @@ def test_episode_bag_gives_its_first_frame_joints_and_instruction(tmp_path):
     assert observation.instruction == 'stack the blocks'
     with pytest.raises(ValueError, match='no topics'):
         from_episode_bag(path, image_topics=('/missing/image',))
+
+
+@pytest.mark.shared_data
+def test_droid_train_files_without_a_joints_field_use_the_15hz_state(droid_dir):
+    annotation = droid_dir / 'droid_subset' / 'annotation' / 'train' / '0.json'
+    data = json.loads(annotation.read_text())
+    assert 'joints' not in data
+    observation = from_droid_episode(annotation, frame=4)
+    assert np.allclose(observation.joint_position,
+                       data['observation.state.joint_position'][12])
