@@ -13,8 +13,7 @@ import argparse
 import dataclasses
 import json
 from pathlib import Path
-import sys
-from typing import Any, Dict, Optional, Sequence
+from typing import Any, Dict
 
 from ctrl_world_ros.model.config import config_names, get_config, TextConfig, WorldModelConfig
 
@@ -150,20 +149,3 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                       help=f'a checkpoint folder or one of {", ".join(config_names())}')
     info.set_defaults(handler=_info)
     return parser
-
-
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Run ``model ...`` on its own parser (before the group is wired into ``ctrl-world``)."""
-    parser = argparse.ArgumentParser(prog='ctrl-world')
-    groups = parser.add_subparsers(dest='group', required=True, metavar='COMMAND')
-    add_parser(groups)
-    args = parser.parse_args(argv)
-    try:
-        return int(args.handler(args) or 0)
-    except (ValueError, FileNotFoundError) as error:
-        print(f'ctrl-world: error: {error}', file=sys.stderr)
-        return 2
-
-
-if __name__ == '__main__':
-    sys.exit(main())

@@ -20,16 +20,6 @@ from ctrl_world_ros.model.config import get_config
 from ctrl_world_ros.model.world_model import CtrlWorldModel
 
 
-@pytest.fixture(autouse=True, scope='module')
-def _one_thread():
-    # Tiny tensors: a second intra-op thread only adds synchronisation (and stalls badly
-    # on a busy machine).
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _model(seed=0, **changes):
     torch.manual_seed(seed)
     return CtrlWorldModel(dataclasses.replace(get_config('tiny'), **changes)).eval()

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 import transformers
 
-from ctrl_world_ros.cli import model as model_cli
+from ctrl_world_ros.cli import main as cli
 from ctrl_world_ros.model import official_import
 from ctrl_world_ros.model.checkpoint import load_checkpoint, read_metadata
 from ctrl_world_ros.model.config import get_config
@@ -31,14 +31,6 @@ from ctrl_world_ros.model.pose_encoder import ClipTextEmbedder
 from ctrl_world_ros.model.world_model import CtrlWorldModel
 
 TEXT = ['pick up the cup']
-
-
-@pytest.fixture(autouse=True, scope='module')
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 @pytest.fixture(scope='module')
@@ -306,26 +298,26 @@ def test_svd_folder_is_checked_against_the_config(tmp_path):
 
 def test_cli_import_and_info(tiny_release, tmp_path, capsys):
     out = tmp_path / 'ckpt'
-    assert model_cli.main(['model', 'import-official', '--checkpoint',
-                           str(tiny_release['path']), '--out', str(out), '--config', 'tiny',
-                           '--clip-folder', str(tiny_release['clip'])]) == 0
+    assert cli.main(['model', 'import-official', '--checkpoint',
+                     str(tiny_release['path']), '--out', str(out), '--config', 'tiny',
+                     '--clip-folder', str(tiny_release['clip'])]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report['coverage']['complete'] and report['dtype'] == 'bfloat16'
-    assert model_cli.main(['model', 'info', str(out)]) == 0
+    assert cli.main(['model', 'info', str(out)]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info['source'] == 'checkpoint' and info['config']['text']['enabled']
     counts = info['parameters']
     assert counts['total'] == counts['unet'] + counts['vae'] + counts['action_encoder']
     assert info['metadata']['imported_from']['file_name'] == 'checkpoint-10.pt'
-    assert model_cli.main(['model', 'info', 'svd']) == 0
+    assert cli.main(['model', 'info', 'svd']) == 0
     assert json.loads(capsys.readouterr().out)['parameters']['unet'] == 1_524_623_082
-    assert model_cli.main(['model', 'info', 'nonsense']) == 2
+    assert cli.main(['model', 'info', 'nonsense']) == 2
     assert 'neither a checkpoint folder' in capsys.readouterr().err
 
 
 def test_cli_key_coverage_runs_as_a_module():
     result = subprocess.run(
-        [sys.executable, '-m', 'ctrl_world_ros.cli.model', 'model', 'key-coverage'],
+        [sys.executable, '-m', 'ctrl_world_ros.cli.main', 'model', 'key-coverage'],
         capture_output=True, text=True, timeout=300, check=False)
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)

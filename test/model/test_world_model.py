@@ -16,16 +16,6 @@ from ctrl_world_ros.model.pose_encoder import PoseEncoder
 from ctrl_world_ros.model.world_model import CtrlWorldModel
 
 
-@pytest.fixture(autouse=True, scope='module')
-def _one_thread():
-    # Tiny tensors: a second intra-op thread only adds synchronisation (and stalls badly
-    # on a busy machine).
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _model(num_views=3, **changes):
     torch.manual_seed(0)
     config = dataclasses.replace(get_config('tiny'), num_views=num_views, **changes)
