@@ -8,7 +8,7 @@ files and the ``droid_new_setup`` clips), or the first frame of a recorded MCAP 
 from dataclasses import dataclass
 import json
 from pathlib import Path
-from typing import Sequence, Union
+from typing import Optional, Sequence, Union
 
 import cv2
 import numpy as np
@@ -143,34 +143,52 @@ def from_droid_episode(annotation: PathLike, frame: int = 0) -> InitialObservati
 
 
 def from_episode_bag(path: PathLike, image_topics: Sequence[str] = topics.IMAGE_TOPICS,
-                     joint_states_topic: str = topics.JOINT_STATES) -> InitialObservation:
+                     joint_states_topic: str = topics.JOINT_STATES,
+                     joint_names: Optional[Sequence[str]] = None) -> InitialObservation:
     """Read the first views, joint state and instruction of a recorded MCAP episode.
 
-    Works on the node's and the simulator's episodes (or any bag with these topics). The
-    gripper is the 8th joint of the first joint state: a ``*finger_joint`` opening in m is
-    converted to the 0 open .. 1 closed convention, any other joint is taken as 0..1.
+    Works on the node's and the simulator's episodes (or any bag with these topics); only
+    the first message of each topic is decoded. ``joint_names`` (7 arm joints, optionally
+    the gripper joint 8th) selects joints by name; without it the first 7 positions are the
+    arm and an 8th, if present, the gripper. A ``*finger_joint`` opening in m is converted
+    to the 0 open .. 1 closed convention, any other gripper joint is taken as 0..1. The
+    instruction is the episode metadata's, else the first ``/droid/instruction`` message.
     """
     with EpisodeReader(path, require_episode=False) as reader:
         available = reader.topics()
         missing = [t for t in (*image_topics, joint_states_topic) if t not in available]
         if missing:
             raise ValueError(f'{path}: no topics {missing} (has {sorted(available)})')
-        views = []
-        for topic in image_topics:
-            first = next(iter(reader.messages(topic)))
-            views.append(image_to_rgb(first.message))
-        state = next(iter(reader.messages(joint_states_topic))).message
-        instruction = ''
-        if topics.INSTRUCTION in available:
-            instruction = str(next(iter(reader.messages(topics.INSTRUCTION))).message.data)
+        views = [image_to_rgb(_first_message(reader, topic, path)) for topic in image_topics]
+        state = _first_message(reader, joint_states_topic, path)
+        instruction = reader.metadata.instruction if reader.metadata else ''
+        if not instruction and topics.INSTRUCTION in available:
+            instruction = str(_first_message(reader, topics.INSTRUCTION, path).data)
+    shapes = {view.shape for view in views}
+    if len(shapes) != 1:
+        raise ValueError(f'{path}: the first images differ in size: {sorted(shapes)}')
+    names = [str(name) for name in state.name]
     positions = np.asarray(state.position, dtype=np.float64)
+    if joint_names is not None:
+        absent = [name for name in joint_names[:7] if name not in names]
+        if absent:
+            raise ValueError(f'{path}: the first joint state lacks joints {absent}')
+        wanted = [name for name in joint_names if name in names]
+        positions = positions[[names.index(name) for name in wanted]]
+        names = wanted
     if positions.shape[0] < 7:
         raise ValueError(f'{path}: the first joint state has {positions.shape[0]} joints, '
                          'fewer than 7')
     gripper = 0.0
     if positions.shape[0] > 7:
-        name = str(state.name[7]) if len(state.name) > 7 else ''
+        name = names[7] if len(names) > 7 else ''
         raw = float(positions[7])
         gripper = float(finger_to_gripper(raw)) if name.endswith('finger_joint') else raw
     return InitialObservation(np.stack(views), positions[:7], float(np.clip(gripper, 0, 1)),
                               instruction, source=f'bag:{path}')
+
+
+def _first_message(reader: EpisodeReader, topic: str, path: PathLike):
+    for item in reader.messages(topic):
+        return item.message
+    raise ValueError(f'{path}: topic {topic} has no messages')

@@ -7,7 +7,7 @@ neutral grey scene). Every failure is a :class:`SetupError` whose message says w
 asked for and what exists, so the node can print it and exit with a non-zero status.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import difflib
 import hashlib
 from pathlib import Path
@@ -25,12 +25,12 @@ from ctrl_world_ros.model.sampler import get_sampler_preset, with_overrides
 from ctrl_world_ros.model.world_model import CtrlWorldModel
 from ctrl_world_ros.robot.adapters import load_adapter
 from ctrl_world_ros.robot.description import (
-    DROID_RESET_POSE, finger_to_gripper, RobotDescription)
+    DROID_RESET_POSE, RobotDescription)
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
 from ctrl_world_ros.rollout.engine import ImaginationConfig, ImaginationEngine
 from ctrl_world_ros.rollout.history import HistoryConfig
 from ctrl_world_ros.rollout.initial_observation import (
-    from_droid_episode, from_image_files, InitialObservation)
+    from_droid_episode, from_episode_bag, from_image_files, InitialObservation)
 from ctrl_world_ros.ros.node_config import TopicNames, WorldModelNodeConfig
 
 NEUTRAL_GREY = 128
@@ -179,37 +179,18 @@ def observation_from_episode(path: Path, topics: TopicNames,
     """
     with EpisodeReader(path, require_episode=False) as reader:
         known = reader.topics()
-        candidates = (tuple(topics.images), IMAGE_TOPICS)
-        names = next((c for c in candidates if all(t in known for t in c)), None)
-        if names is None:
-            images = sorted(t for t, info in known.items() if info.msg_type.endswith('Image'))
-            raise SetupError(f'{path}: no image topics {list(topics.images)} or '
-                             f'{list(IMAGE_TOPICS)}; it has {images}')
-        views = []
-        for name in names:
-            frames = reader.images(name).frames
-            if not len(frames):
-                raise SetupError(f'{path}: topic {name} has no images')
-            views.append(frames[0])
-        joint_topic = topics.joint_states if topics.joint_states in known else JOINT_STATES
-        if joint_topic not in known:
-            raise SetupError(f'{path}: no joint states on {topics.joint_states}')
-        arm = list(description.joint_names)
-        finger = description.gripper_joint_name
-        try:
-            series = reader.joint_states(joint_topic, joints=arm + [finger])
-            gripper = float(finger_to_gripper(series.positions[0, 7]))
-        except BagError:
-            series = reader.joint_states(joint_topic, joints=arm)
-            gripper = 0.0
-        if not len(series.positions):
-            raise SetupError(f'{path}: {joint_topic} has no messages')
-        instruction = reader.metadata.instruction if reader.metadata else ''
-    shapes = {view.shape for view in views}
-    if len(shapes) != 1:
-        raise SetupError(f'{path}: the first images differ in size: {sorted(shapes)}')
-    return InitialObservation(np.stack(views), series.positions[0, :7], gripper, instruction,
-                              source=f'mcap:{path}')
+    candidates = (tuple(topics.images), IMAGE_TOPICS)
+    names = next((c for c in candidates if all(t in known for t in c)), None)
+    if names is None:
+        images = sorted(t for t, info in known.items() if info.msg_type.endswith('Image'))
+        raise SetupError(f'{path}: no image topics {list(topics.images)} or '
+                         f'{list(IMAGE_TOPICS)}; it has {images}')
+    joint_topic = topics.joint_states if topics.joint_states in known else JOINT_STATES
+    if joint_topic not in known:
+        raise SetupError(f'{path}: no joint states on {topics.joint_states}')
+    joints = [*description.joint_names, description.gripper_joint_name]
+    observation = from_episode_bag(path, names, joint_topic, joint_names=joints)
+    return replace(observation, source=f'mcap:{path}')
 
 
 def load_initial_observation(config: WorldModelNodeConfig, view_size: Tuple[int, int],
