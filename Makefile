@@ -8,6 +8,9 @@ SETUP_INPUTS := scripts/setup.sh requirements.txt setup.py setup.cfg package.xml
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 ROS_DOMAIN_ID ?= $(shell echo $$(( $$$$ % 90 + 10 )))
 export ROS_DOMAIN_ID
+# Headless offscreen rendering for the simulator (override with osmesa where EGL is absent).
+MUJOCO_GL ?= egl
+export MUJOCO_GL
 
 .PHONY: setup test lint demo clean
 

@@ -107,17 +107,20 @@ class ScriptedExpert:
     Args:
         env: the environment (reset already).
         config: gains and geometry.
+        episode: the episode to act out (default: the env's own); pass a changed copy to
+            script a failure, e.g. another ``target`` for a wrong-object episode.
 
     """
 
-    def __init__(self, env, config: ExpertConfig = ExpertConfig()) -> None:
-        """Plan the waypoints of the env's current episode."""
+    def __init__(self, env, config: ExpertConfig = ExpertConfig(),
+                 episode=None) -> None:
+        """Plan the waypoints of ``episode`` (default: the env's current episode)."""
         self._env = env
         self._config = config
         self._model = env.model
         self._data = env.data
         self._index = env.index
-        self._episode = env.episode
+        self._episode = env.episode if episode is None else episode
         self._tracking = env.tracking
         self._jacp = np.zeros((3, self._model.nv))
         self._jacr = np.zeros((3, self._model.nv))
