@@ -5,6 +5,8 @@ from pathlib import Path
 
 import pytest
 
+from ctrl_world_ros.sim.dataset import DatasetConfig, generate_dataset
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -52,3 +54,13 @@ def ros_env(tmp_path) -> dict:
     env['ROS_LOG_DIR'] = str(tmp_path / 'ros_log')
     env['PYTHONUNBUFFERED'] = '1'
     return env
+
+
+@pytest.fixture(scope='session')
+def sim_dataset(tmp_path_factory):
+    """Four short simulator episodes (one in the val split) at 24x40."""
+    out = tmp_path_factory.mktemp('sim_dataset')
+    generate_dataset(DatasetConfig(episodes=4, seed=0, image_height=24, image_width=40,
+                                   max_steps=45, validation_fraction=0.3), out,
+                     progress=False)
+    return out

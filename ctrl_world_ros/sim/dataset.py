@@ -394,5 +394,5 @@ def summarize(summaries: Sequence[Dict]) -> Dict:
             counts['episodes'] += 1
             counts['success'] += int(entry['success'])
         report['splits'][entry['split']] = report['splits'].get(entry['split'], 0) + 1
-    report['chunks_1s'] = report['steps'] // DROID_CONTROL_HZ
+    report['chunks_1s'] = int(report['steps'] // DROID_CONTROL_HZ)
     return report

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from ctrl_world_ros.sim.behaviours import (
-    BEHAVIOURS, BehaviourConfig, DEFAULT_MIX, make_behaviour)
+    BehaviourConfig, BEHAVIOURS, DEFAULT_MIX, make_behaviour)
 from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
 
 SEED = 3

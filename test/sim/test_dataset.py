@@ -12,7 +12,7 @@ from ctrl_world_ros.sim.dataset import (
     DatasetConfig, episode_file_name, generate_dataset, INDEX_FILE, plan_episode, read_index,
     SIM_METADATA_NAME, summarize)
 
-SMALL = dict(image_height=24, image_width=40, max_steps=20)
+SMALL = {'image_height': 24, 'image_width': 40, 'max_steps': 20}
 
 
 def _config(episodes=3, **changes):

@@ -1,0 +1,51 @@
+"""``ctrl-world train``: train a world model from a recipe, resumably.
+
+``ctrl-world train --recipe default --data DIR... --out RUN`` runs every stage (frame
+cache, VAE, latent cache, diffusion training) and resumes an interrupted run in the same
+``RUN`` folder. ``--init CHECKPOINT`` fine-tunes a checkpoint (e.g. the imported official
+model with ``--recipe svd_finetune``) on the user's DROID-format or MCAP episodes. Under
+``torchrun --nproc-per-node N`` the diffusion stage runs data-parallel.
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+from ctrl_world_ros.training.pipeline import run_recipe
+from ctrl_world_ros.training.recipes import get_recipe, RECIPES
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``train`` command to the ``ctrl-world`` subparsers."""
+    parser = subparsers.add_parser(
+        'train', help='train or fine-tune a world model (resumable)',
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--recipe', default='default', choices=sorted(RECIPES),
+                        help='training recipe (default: default, the shipped model)')
+    parser.add_argument('--data', nargs='+', required=True, metavar='PATH',
+                        help='episode files or folders: MCAP episodes (e.g. a '
+                             '`ctrl-world sim generate` folder) or a DROID-layout root')
+    parser.add_argument('--out', required=True, metavar='DIR',
+                        help='run folder (an existing one is resumed)')
+    parser.add_argument('--init', default=None, metavar='CHECKPOINT',
+                        help='start from this checkpoint folder (fine-tuning)')
+    parser.add_argument('--device', default='cpu', help="torch device, e.g. 'cuda'")
+    parser.add_argument('--steps', type=int, default=None,
+                        help='diffusion steps (default: from the recipe)')
+    parser.add_argument('--workers', type=int, default=1,
+                        help='processes reading episodes into the frame cache')
+    parser.add_argument('--quiet', action='store_true', help='no progress bars')
+    parser.set_defaults(handler=run_train)
+    return parser
+
+
+def run_train(args: argparse.Namespace) -> int:
+    """Run the recipe; print the final checkpoint folder as JSON."""
+    init = Path(args.init) if args.init else None
+    if init is not None and not init.is_dir():
+        raise FileNotFoundError(f'no checkpoint folder at {init}')
+    final = run_recipe(get_recipe(args.recipe), args.data, args.out, device=args.device,
+                       init=init, steps=args.steps, workers=args.workers,
+                       progress=not args.quiet)
+    print(json.dumps({'checkpoint': str(final)}))
+    return 0

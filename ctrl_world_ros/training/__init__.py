@@ -1,0 +1,1 @@
+"""Training the world model: VAE, windows of cached latents, the diffusion trainer, recipes."""

@@ -1,0 +1,79 @@
+"""Named training recipes: everything needed to reproduce a shipped model from seeds.
+
+``default`` is the recipe of the model shipped in the package: the ``default`` config
+trained from scratch on the synthetic simulator dataset (``ctrl-world sim generate``
+with the recipe's dataset settings), VAE first, then the diffusion model on cached
+latents. ``svd_finetune`` fine-tunes the official-size model (imported with
+``ctrl-world model import-official``) with the reference's optimiser settings. ``tiny``
+exercises every stage in seconds (tests, smoke runs).
+"""
+
+from dataclasses import dataclass, field
+import difflib
+from types import MappingProxyType
+from typing import Callable, Mapping, Optional
+
+from ctrl_world_ros.sim.dataset import DatasetConfig
+from ctrl_world_ros.training.trainer import TrainConfig
+from ctrl_world_ros.training.vae import VAETrainConfig
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A reproducible training run.
+
+    Attributes:
+        name: recipe name.
+        model_config: world-model config name (``ctrl_world_ros.model.config``).
+        dataset: the synthetic dataset it trains on (None: the user's data).
+        vae: autoencoder training (None: keep the model's VAE, e.g. the SVD one).
+        train: diffusion training.
+
+    """
+
+    name: str
+    model_config: str
+    dataset: Optional[DatasetConfig]
+    vae: Optional[VAETrainConfig]
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+def _default() -> Recipe:
+    return Recipe(
+        name='default', model_config='default',
+        dataset=DatasetConfig(episodes=1200, seed=0),
+        vae=VAETrainConfig(steps=1500, batch_size=32, learning_rate=1e-3),
+        train=TrainConfig(steps=6000, batch_size=8, learning_rate=3e-4, warmup_steps=200,
+                          ema_decay=0.995, checkpoint_every=250, validate_every=1000))
+
+
+def _svd_finetune() -> Recipe:
+    return Recipe(
+        name='svd_finetune', model_config='svd', dataset=None, vae=None,
+        train=TrainConfig(steps=20000, batch_size=4, learning_rate=1e-5, warmup_steps=500,
+                          weight_decay=0.01, ema_decay=0.0, mixed_precision='fp16',
+                          checkpoint_every=1000, validate_every=2000))
+
+
+def _tiny() -> Recipe:
+    return Recipe(
+        name='tiny', model_config='tiny', dataset=DatasetConfig(episodes=4, seed=0),
+        vae=VAETrainConfig(steps=20, batch_size=8, scale_samples=64),
+        train=TrainConfig(steps=20, batch_size=2, warmup_steps=5, checkpoint_every=10,
+                          validate_every=10, log_every=5, history_indices=(0, -1)))
+
+
+RECIPES: Mapping[str, Callable[[], Recipe]] = MappingProxyType({
+    'default': _default,
+    'svd_finetune': _svd_finetune,
+    'tiny': _tiny,
+})
+
+
+def get_recipe(name: str) -> Recipe:
+    """Return the named recipe; unknown names suggest the closest."""
+    if name in RECIPES:
+        return RECIPES[name]()
+    close = difflib.get_close_matches(str(name), list(RECIPES), n=1)
+    hint = f'; did you mean {close[0]!r}?' if close else ''
+    raise ValueError(f'unknown recipe {name!r} (known: {", ".join(RECIPES)}){hint}')
