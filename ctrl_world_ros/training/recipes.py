@@ -43,7 +43,7 @@ def _default() -> Recipe:
         name='default', model_config='default',
         dataset=DatasetConfig(episodes=1200, seed=0),
         vae=VAETrainConfig(steps=1500, batch_size=32, learning_rate=1e-3),
-        train=TrainConfig(steps=6000, batch_size=8, learning_rate=3e-4, warmup_steps=200,
+        train=TrainConfig(steps=2000, batch_size=8, learning_rate=3e-4, warmup_steps=100,
                           ema_decay=0.995, checkpoint_every=250, validate_every=1000))
 
 

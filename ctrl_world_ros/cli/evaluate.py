@@ -1,0 +1,110 @@
+"""``ctrl-world evaluate``: measure world models.
+
+``ctrl-world evaluate quality --episodes PATH... --out DIR`` runs the paper's open-loop
+protocol (``ctrl_world_ros.evaluation.quality``): auto-regressive 1-s chunks driven by the
+recorded poses from each episode's first frame, scored per view with PSNR / SSIM on whole
+frames and on the moving region, against copy-last-frame and the VAE reconstruction.
+Writes ``quality.json``, ``quality.md`` and ``strip.png`` into DIR.
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+from ctrl_world_ros.data.episode_frames import find_episodes
+from ctrl_world_ros.evaluation.quality import (
+    copy_last, imagine, load_clips, new_frames_per_chunk, score, vae_reconstruction)
+from ctrl_world_ros.evaluation.report import frame_strip, markdown_table
+from ctrl_world_ros.model.sampler import get_sampler_preset, SAMPLER_PRESETS
+from ctrl_world_ros.rollout.history import HISTORY_MODES, HistoryConfig
+from ctrl_world_ros.ros.world_model_setup import default_history_indices, load_world_model
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``evaluate`` command group to the ``ctrl-world`` subparsers."""
+    parser = subparsers.add_parser(
+        'evaluate', help='measure world models (prediction quality)',
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
+    quality = commands.add_parser(
+        'quality', help='open-loop prediction quality (PSNR / SSIM, moving region)',
+        description='Score world models on held-out episodes; writes quality.json, '
+                    'quality.md and strip.png.')
+    quality.add_argument('--episodes', nargs='+', required=True, metavar='PATH',
+                         help='episode files or folders (MCAP or DROID layout)')
+    quality.add_argument('--out', required=True, metavar='DIR', help='report folder')
+    quality.add_argument('--model', default='default',
+                         help='the model under test: checkpoint folder or config name '
+                              '(default: the shipped default model)')
+    quality.add_argument('--ablation', action='append', default=[], metavar='NAME=MODEL',
+                         help='a further model to score the same way (repeatable)')
+    quality.add_argument('--history-modes', nargs='+', default=list(HISTORY_MODES),
+                         choices=HISTORY_MODES, help='history selection modes to score')
+    quality.add_argument('--chunks', type=int, default=10, help='1-s chunks per clip')
+    quality.add_argument('--split', default=None,
+                         help="only episodes of this split, e.g. 'val' (default: all)")
+    quality.add_argument('--max-clips', type=int, default=None, help='use at most N clips')
+    quality.add_argument('--sampler', default='fast', choices=sorted(SAMPLER_PRESETS),
+                         help='sampler preset')
+    quality.add_argument('--batch-size', type=int, default=4, help='clips per forward')
+    quality.add_argument('--seed', type=int, default=0, help='sampling seed')
+    quality.add_argument('--quiet', action='store_true', help='no progress bars')
+    quality.set_defaults(handler=run_quality)
+    return parser
+
+
+def _named_models(args: argparse.Namespace):
+    models = [('model', args.model)]
+    for item in args.ablation:
+        name, sep, spec = item.partition('=')
+        if not sep or not name or not spec:
+            raise ValueError(f'--ablation must be NAME=MODEL, got {item!r}')
+        models.append((name, spec))
+    return models
+
+
+def run_quality(args: argparse.Namespace) -> int:
+    """Run the quality evaluation; print the mean metrics as JSON."""
+    if args.chunks < 1:
+        raise ValueError(f'--chunks must be >= 1, got {args.chunks}')
+    loaded = [(name, load_world_model(spec)) for name, spec in _named_models(args)]
+    reference = loaded[0][1].model
+    config = reference.config
+    frames = args.chunks * new_frames_per_chunk(reference)
+    clips, skipped = load_clips(find_episodes(args.episodes), config.view_height,
+                                config.view_width, frames, split=args.split)
+    if args.max_clips is not None:
+        clips = clips[:args.max_clips]
+    if not clips:
+        raise ValueError(f'no episode has the {frames + 1} frames of {args.chunks} chunks '
+                         f'({len(skipped)} too short)')
+    sampler = get_sampler_preset(args.sampler)
+    predictions = {'copy_last': copy_last(clips, frames),
+                   'vae_reconstruction': vae_reconstruction(reference, clips, frames)}
+    for name, item in loaded:
+        model = item.model.eval()
+        if model.config.view_height != config.view_height or (
+                model.config.view_width != config.view_width):
+            raise ValueError(f'{name}: views of {model.config.view_height}x'
+                             f'{model.config.view_width}, the model under test has '
+                             f'{config.view_height}x{config.view_width}')
+        for mode in args.history_modes:
+            history = HistoryConfig(mode=mode,
+                                    indices=default_history_indices(model.config.num_history))
+            label = f'{item.name if name == "model" else name}:{mode}'
+            predictions[label] = imagine(model, clips, args.chunks, history, sampler,
+                                         seed=args.seed, batch_size=args.batch_size,
+                                         progress=not args.quiet)
+    results = score(predictions, clips)
+    results.update(chunks=args.chunks, frames=frames, skipped_short=len(skipped),
+                   sampler=args.sampler, seed=args.seed,
+                   models={name: item.source for name, item in loaded},
+                   sources=[clip.source for clip in clips])
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / 'quality.json').write_text(json.dumps(results, indent=2) + '\n')
+    (out / 'quality.md').write_text(markdown_table(results, 'Prediction quality'))
+    frame_strip(out / 'strip.png', clips[0], predictions)
+    print(json.dumps({name: table['mean'] for name, table in results['methods'].items()},
+                     indent=2))
+    return 0

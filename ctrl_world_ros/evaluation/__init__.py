@@ -1,0 +1,1 @@
+"""Evaluations: prediction quality of world models (and, later, policies in imagination)."""

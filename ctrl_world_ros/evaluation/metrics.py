@@ -1,0 +1,57 @@
+"""Image metrics of predicted video: PSNR and SSIM, on whole frames and on moving pixels.
+
+Frames are float tensors in [0, 1], [T, 3, H, W]. The moving region of a clip is every
+pixel whose ground truth changes by more than ``MOVING_THRESHOLD`` (any channel) from the
+clip's first frame at some time: static background is easy to copy, so the moving
+region is where a world model earns its keep.
+"""
+
+from typing import Dict, Optional
+
+import torch
+from torchmetrics.functional.image import structural_similarity_index_measure
+
+MOVING_THRESHOLD = 0.05
+"""Change of a ground-truth pixel (fraction of full range) that marks it as moving."""
+
+
+def moving_mask(truth: torch.Tensor, first: torch.Tensor,
+                threshold: float = MOVING_THRESHOLD) -> torch.Tensor:
+    """Return the [H, W] bool mask of pixels of ``truth`` [T, 3, H, W] that leave ``first``."""
+    change = (truth - first[None]).abs().amax(dim=1)  # [T, H, W]
+    return change.amax(dim=0) > threshold
+
+
+def psnr(mse: torch.Tensor) -> torch.Tensor:
+    """Return PSNR in dB of mean squared errors of [0, 1] images."""
+    return 10.0 * torch.log10(1.0 / mse.clamp_min(1e-10))
+
+
+def clip_metrics(predicted: torch.Tensor, truth: torch.Tensor,
+                 mask: Optional[torch.Tensor]) -> Dict[str, float]:
+    """Return PSNR / SSIM of one clip, on whole frames and on the moving region.
+
+    PSNR is that of the clip's mean squared error (over all its frames, so one exactly
+    copied frame cannot dominate a mean of per-frame PSNRs); SSIM is the mean of the SSIM
+    map over the frames (and over the moving pixels).
+
+    Args:
+        predicted: [T, 3, H, W] in [0, 1].
+        truth: [T, 3, H, W] in [0, 1].
+        mask: [H, W] moving pixels; None or empty leaves the moving metrics out.
+
+    """
+    predicted = predicted.float().clamp(0.0, 1.0)
+    truth = truth.float()
+    squared = (predicted - truth) ** 2  # [T, 3, H, W]
+    _, ssim_map = structural_similarity_index_measure(
+        predicted, truth, data_range=1.0, reduction='none', return_full_image=True)
+    result = {'psnr': float(psnr(squared.mean())),
+              'ssim': float(ssim_map.mean(dim=(1, 2, 3)).mean())}
+    if mask is not None and bool(mask.any()):
+        weight = mask.float()[None, None]
+        pixels = weight.sum() * truth.shape[1]
+        moving_mse = (squared * weight).sum() / (pixels * truth.shape[0])
+        result['psnr_moving'] = float(psnr(moving_mse))
+        result['ssim_moving'] = float(((ssim_map * weight).sum(dim=(1, 2, 3)) / pixels).mean())
+    return result

@@ -1,0 +1,184 @@
+"""Prediction quality of a world model: the paper's open-loop rollout protocol.
+
+From each held-out episode, the model sees the first frame and then imagines ``chunks``
+auto-regressive chunks (1 s each: 5 new frames at 5 Hz) conditioned on the episode's
+recorded poses, with history frames chosen from its own memory exactly as the
+imagination engine does (stride or pose retrieval). The predicted frames are compared
+with the recorded ones per view (:mod:`ctrl_world_ros.evaluation.metrics`).
+
+Reference rows measured the same way: ``copy_last`` (the observed first frame repeated,
+what a model that predicts no motion scores) and ``vae_reconstruction`` (ground truth
+through the autoencoder: no world model beats its own VAE).
+"""
+
+from dataclasses import dataclass
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ctrl_world_ros.data.episode_frames import read_episode
+from ctrl_world_ros.evaluation.metrics import clip_metrics, moving_mask
+from ctrl_world_ros.model.sampler import SamplerConfig
+from ctrl_world_ros.model.world_model import CtrlWorldModel
+from ctrl_world_ros.rollout.history import HistoryConfig, select_history
+from ctrl_world_ros.rollout.memory import FrameMemory, MemoryEntry
+from ctrl_world_ros.rollout.predictor import predict_future_latents
+
+VIEW_NAMES = ('exterior_1', 'exterior_2', 'wrist')
+METRICS = ('psnr', 'ssim', 'psnr_moving', 'ssim_moving')
+UNAVAILABLE = {
+    'lpips': 'needs the LPIPS (AlexNet/VGG) feature weights, which cannot be downloaded here',
+    'fid': 'needs the Inception-v3 feature weights, which cannot be downloaded here',
+    'fvd': 'needs the I3D feature weights, which cannot be downloaded here',
+}
+"""Metrics that need pretrained feature extractors: reported as unavailable, never faked."""
+
+
+@dataclass(frozen=True)
+class Clip:
+    """One evaluation clip at the model's view size.
+
+    Attributes:
+        images: [T + 1, V, H, W, 3] uint8 recorded frames; frame 0 is the observed one.
+        poses: [T + 1, 7] recorded poses (xyz m, euler rad, gripper).
+        source: the episode it came from.
+
+    """
+
+    images: np.ndarray
+    poses: np.ndarray
+    source: str
+
+
+def new_frames_per_chunk(model: CtrlWorldModel) -> int:
+    """Return the frames a chunk adds (the future minus the current frame if included)."""
+    config = model.config
+    return config.num_future - int(config.future_includes_current)
+
+
+def load_clips(paths: Sequence, height: int, width: int, frames: int,
+               split: Optional[str] = None) -> Tuple[List[Clip], List[str]]:
+    """Read the first ``frames + 1`` frames of each episode; return (clips, too-short ones).
+
+    With ``split``, episodes of another split ('train' / 'val') are left out.
+    """
+    clips, skipped = [], []
+    for path in paths:
+        episode = read_episode(path, height, width)
+        if split is not None and episode.split != split:
+            continue
+        if episode.num_frames < frames + 1:
+            skipped.append(str(path))
+            continue
+        clips.append(Clip(episode.images[:frames + 1], episode.poses[:frames + 1],
+                          episode.source))
+    return clips, skipped
+
+
+def _to_float(images: np.ndarray) -> torch.Tensor:
+    """[..., H, W, 3] uint8 -> [..., 3, H, W] float in [0, 1]."""
+    tensor = torch.from_numpy(np.ascontiguousarray(images)).float() / 255.0
+    return tensor.movedim(-1, -3)
+
+
+def _to_uint8(images: torch.Tensor) -> np.ndarray:
+    """[..., 3, H, W] float in [0, 1] -> [..., H, W, 3] uint8."""
+    return (images.clamp(0, 1) * 255.0).round().byte().movedim(-3, -1).cpu().numpy()
+
+
+def imagine(model: CtrlWorldModel, clips: Sequence[Clip], chunks: int, history: HistoryConfig,
+            sampler: SamplerConfig, seed: int = 0, batch_size: int = 4,
+            progress: bool = True) -> np.ndarray:
+    """Roll the model out open-loop over each clip; return frames [N, T, V, H, W, 3] uint8.
+
+    T = ``chunks * new_frames_per_chunk(model)``; frame t of the result predicts recorded
+    frame t + 1 of the clip.
+    """
+    step = new_frames_per_chunk(model)
+    first_new = 1 if model.config.future_includes_current else 0
+    generator = torch.Generator(device=model.device).manual_seed(seed)
+    results = []
+    bar = tqdm(total=len(clips) * chunks, desc='imagine', unit='chunk', disable=not progress)
+    for start in range(0, len(clips), batch_size):
+        batch = clips[start:start + batch_size]
+        with torch.no_grad():
+            first = model.encode_views(torch.from_numpy(np.stack(
+                [clip.images[0] for clip in batch])).permute(0, 1, 4, 2, 3).to(model.device))
+        memories = []
+        for index, clip in enumerate(batch):
+            memory = FrameMemory(capacity=1 + chunks * step)
+            memory.append(MemoryEntry(latent=first[index].float().cpu(), pose=clip.poses[0],
+                                      step=0))
+            memories.append(memory)
+        predicted = []
+        for chunk in range(chunks):
+            current = chunk * step
+            future = np.arange(model.config.num_future) + current + 1 - first_new
+            chosen = [select_history(memory, history, clip.poses[future])
+                      for memory, clip in zip(memories, batch)]
+            latents = predict_future_latents(
+                model, sampler,
+                history=torch.stack([torch.stack([e.latent for e in entries])
+                                     for entries in chosen]).to(model.device),
+                condition=torch.stack([m.latest.latent for m in memories]).to(model.device),
+                poses=torch.from_numpy(np.stack([np.concatenate(
+                    [np.stack([e.pose for e in entries]), clip.poses[future]])
+                    for entries, clip in zip(chosen, batch)])).float(),
+                generator=generator)[:, first_new:].float().cpu()
+            for memory, clip, clip_latents in zip(memories, batch, latents):
+                for offset in range(step):
+                    frame = current + 1 + offset
+                    memory.append(MemoryEntry(latent=clip_latents[offset],
+                                              pose=clip.poses[frame], step=3 * frame))
+            predicted.append(latents)
+            bar.update(len(batch))
+        with torch.no_grad():
+            decoded = model.decode_views(torch.cat(predicted, dim=1).to(model.device))
+        results.append(_to_uint8(decoded))
+    bar.close()
+    return np.concatenate(results)
+
+
+def copy_last(clips: Sequence[Clip], frames: int) -> np.ndarray:
+    """The no-motion baseline: each clip's observed frame repeated [N, T, V, H, W, 3]."""
+    return np.stack([np.repeat(clip.images[:1], frames, axis=0) for clip in clips])
+
+
+def vae_reconstruction(model: CtrlWorldModel, clips: Sequence[Clip], frames: int) -> np.ndarray:
+    """Recorded frames 1..T through the model's autoencoder [N, T, V, H, W, 3]."""
+    out = []
+    for clip in clips:
+        images = torch.from_numpy(clip.images[1:frames + 1]).permute(0, 1, 4, 2, 3)
+        with torch.no_grad():
+            latents = model.encode_views(images.to(model.device))
+            out.append(_to_uint8(model.decode_views(latents[None])[0]))
+    return np.stack(out)
+
+
+def score(predictions: Dict[str, np.ndarray], clips: Sequence[Clip],
+          views: Sequence[str] = VIEW_NAMES) -> Dict:
+    """Return the metrics JSON: per method, per view and mean over views (see module doc)."""
+    methods = {}
+    for name, predicted in predictions.items():
+        frames = predicted.shape[1]
+        per_view: Dict[str, Dict[str, List[float]]] = {v: {m: [] for m in METRICS}
+                                                       for v in views}
+        for clip, clip_prediction in zip(clips, predicted):
+            truth = _to_float(clip.images[1:frames + 1])  # [T, V, 3, H, W]
+            first = _to_float(clip.images[0])
+            guess = _to_float(clip_prediction)
+            for view_index, view in enumerate(views):
+                mask = moving_mask(truth[:, view_index], first[view_index])
+                values = clip_metrics(guess[:, view_index], truth[:, view_index], mask)
+                for metric, value in values.items():
+                    per_view[view][metric].append(value)
+        table = {view: {metric: float(np.mean(values)) if values else None
+                        for metric, values in per_view[view].items()} for view in views}
+        table['mean'] = {metric: float(np.mean([table[v][metric] for v in views
+                                                if table[v][metric] is not None]))
+                         for metric in METRICS}
+        methods[name] = table
+    return {'methods': methods, 'clips': len(clips),
+            'unavailable': dict(UNAVAILABLE)}

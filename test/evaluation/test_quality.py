@@ -1,0 +1,81 @@
+"""Quality evaluation: metrics, the open-loop rollout, and the evaluate CLI end to end."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from ctrl_world_ros.cli.main import main
+from ctrl_world_ros.data.episode_frames import find_episodes
+from ctrl_world_ros.evaluation.metrics import clip_metrics, moving_mask
+from ctrl_world_ros.evaluation.quality import (
+    copy_last, imagine, load_clips, new_frames_per_chunk, score)
+from ctrl_world_ros.model.config import get_config
+from ctrl_world_ros.model.sampler import get_sampler_preset
+from ctrl_world_ros.model.world_model import CtrlWorldModel
+from ctrl_world_ros.rollout.history import HistoryConfig
+
+
+@pytest.fixture(autouse=True, scope='module')
+def _one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def test_metrics_reward_the_truth_and_find_the_moving_pixels():
+    truth = torch.zeros(4, 3, 32, 32)
+    truth[:, :, 8:16, 8:16] = torch.linspace(0.2, 0.8, 4)[:, None, None, None]
+    first = truth[0]
+    mask = moving_mask(truth, first)
+    assert int(mask.sum()) == 64 and bool(mask[10, 10]) and not bool(mask[0, 0])
+    perfect = clip_metrics(truth, truth, mask)
+    still = clip_metrics(first[None].expand_as(truth), truth, mask)
+    assert perfect['psnr'] > 90 and perfect['ssim'] == pytest.approx(1.0)
+    assert still['psnr_moving'] < still['psnr']  # the error sits in the moving region
+    assert still['psnr_moving'] < 20
+    assert 'psnr_moving' not in clip_metrics(truth, truth, torch.zeros(32, 32, dtype=bool))
+
+
+def test_imagine_rolls_out_every_chunk(sim_dataset):
+    torch.manual_seed(0)
+    model = CtrlWorldModel(get_config('tiny')).eval()
+    config = model.config
+    frames = 2 * new_frames_per_chunk(model)
+    clips, _ = load_clips(find_episodes([sim_dataset]), config.view_height,
+                          config.view_width, frames)
+    assert clips
+    sampler = get_sampler_preset('fast')
+    history = HistoryConfig(indices=(0, -1))
+    predicted = imagine(model, clips[:3], 2, history, sampler, batch_size=2, progress=False)
+    assert predicted.shape == (3, frames) + clips[0].images.shape[1:]
+    assert predicted.dtype == np.uint8
+    again = imagine(model, clips[:3], 2, history, sampler, batch_size=2, progress=False)
+    np.testing.assert_array_equal(predicted, again)  # seeded
+    results = score({'copy_last': copy_last(clips[:3], frames), 'model': predicted},
+                    clips[:3])
+    assert set(results['methods']) == {'copy_last', 'model'}
+    assert set(results['unavailable']) == {'lpips', 'fid', 'fvd'}
+
+
+def test_evaluate_quality_cli_writes_the_reports(sim_dataset, tmp_path, capsys):
+    out = tmp_path / 'report'
+    code = main(['evaluate', 'quality', '--episodes', str(sim_dataset), '--model', 'tiny',
+                 '--chunks', '2', '--out', str(out), '--quiet', '--history-modes', 'stride',
+                 'pose'])
+    assert code == 0
+    results = json.loads((out / 'quality.json').read_text())
+    names = set(results['methods'])
+    assert names == {'copy_last', 'vae_reconstruction', 'tiny:stride', 'tiny:pose'}
+    for table in results['methods'].values():
+        assert set(table) == {'exterior_1', 'exterior_2', 'wrist', 'mean'}
+        assert set(table['mean']) == {'psnr', 'ssim', 'psnr_moving', 'ssim_moving'}
+    assert results['clips'] >= 1 and results['chunks'] == 2
+    assert '| copy_last |' in (out / 'quality.md').read_text()
+    assert (out / 'strip.png').stat().st_size > 0
+    capsys.readouterr()
+    assert main(['evaluate', 'quality', '--episodes', str(sim_dataset), '--model', 'tiny',
+                 '--chunks', '500', '--out', str(out), '--quiet']) == 2
+    assert 'no episode has' in capsys.readouterr().err
