@@ -38,6 +38,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                                + f' (default {" ".join(map(str, DEFAULT_MIX))})')
     generate.add_argument('--max-steps', type=int, default=defaults.max_steps,
                           help='control steps per episode at most (15 per second)')
+    generate.add_argument('--hold-steps', type=int, default=defaults.hold_steps,
+                          help='steps recorded after a scripted behaviour finished (set it '
+                               'to --max-steps for fixed-length episodes)')
     generate.add_argument('--height', type=int, default=defaults.image_height,
                           help='view height, pixels')
     generate.add_argument('--width', type=int, default=defaults.image_width,
@@ -56,7 +59,8 @@ def run_generate(args: argparse.Namespace) -> int:
     """Generate the dataset; print the JSON summary."""
     config = DatasetConfig(
         episodes=args.episodes, seed=args.seed, tasks=tuple(args.tasks), mix=tuple(args.mix),
-        max_steps=args.max_steps, image_height=args.height, image_width=args.width,
+        max_steps=args.max_steps, hold_steps=args.hold_steps,
+        image_height=args.height, image_width=args.width,
         validation_fraction=args.validation_fraction, robot_model=args.robot_model)
     summaries = generate_dataset(config, args.out, workers=args.workers,
                                  progress=not args.quiet)

@@ -29,6 +29,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                         help='run folder (an existing one is resumed)')
     parser.add_argument('--init', default=None, metavar='CHECKPOINT',
                         help='start from this checkpoint folder (fine-tuning)')
+    parser.add_argument('--vae-from', default=None, metavar='CHECKPOINT',
+                        help='reuse the VAE of this checkpoint folder (the ablation recipes: '
+                             'RUN/vae of a default run)')
     parser.add_argument('--device', default='cpu', help="torch device, e.g. 'cuda'")
     parser.add_argument('--steps', type=int, default=None,
                         help='diffusion steps (default: from the recipe)')
@@ -42,10 +45,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 def run_train(args: argparse.Namespace) -> int:
     """Run the recipe; print the final checkpoint folder as JSON."""
     init = Path(args.init) if args.init else None
-    if init is not None and not init.is_dir():
-        raise FileNotFoundError(f'no checkpoint folder at {init}')
+    vae_from = Path(args.vae_from) if args.vae_from else None
+    for path in (init, vae_from):
+        if path is not None and not path.is_dir():
+            raise FileNotFoundError(f'no checkpoint folder at {path}')
     final = run_recipe(get_recipe(args.recipe), args.data, args.out, device=args.device,
                        init=init, steps=args.steps, workers=args.workers,
-                       progress=not args.quiet)
+                       progress=not args.quiet, vae_from=vae_from)
     print(json.dumps({'checkpoint': str(final)}))
     return 0

@@ -83,8 +83,14 @@ def encode_frames(model: CtrlWorldModel, frames: np.ndarray,
 
 def build_latent_cache(model: CtrlWorldModel, frames: FrameCache, out: PathLike,
                        batch_size: int = 64, progress: bool = True) -> Path:
-    """Encode every cached frame with ``model``'s VAE and write the cache file ``out``."""
+    """Encode every cached frame with ``model``'s VAE and write the cache file ``out``.
+
+    A model of V views takes the first V cached views (a single-view model: exterior_1).
+    """
     config = model.config
+    if config.num_views > frames.frames.shape[1]:
+        raise ValueError(f'the model takes {config.num_views} views, the frame cache holds '
+                         f'{frames.frames.shape[1]}')
     if frames.view_size != (config.view_height, config.view_width):
         raise ValueError(f'the frame cache holds {frames.view_size} views, the model takes '
                          f'{(config.view_height, config.view_width)}')
@@ -93,7 +99,7 @@ def build_latent_cache(model: CtrlWorldModel, frames: FrameCache, out: PathLike,
     bar = tqdm(total=frames.frames.shape[0], desc='encode latents', unit='frame',
                disable=not progress)
     for start in range(0, frames.frames.shape[0], batch_size):
-        batch = frames.frames[start:start + batch_size]
+        batch = frames.frames[start:start + batch_size, :config.num_views]
         latents.append(encode_frames(model, batch, batch_size).half())
         bar.update(len(batch))
     bar.close()

@@ -98,14 +98,16 @@ def imagine(model: CtrlWorldModel, clips: Sequence[Clip], chunks: int, history: 
     """
     step = new_frames_per_chunk(model)
     first_new = 1 if model.config.future_includes_current else 0
+    views = model.config.num_views
     generator = torch.Generator(device=model.device).manual_seed(seed)
     results = []
     bar = tqdm(total=len(clips) * chunks, desc='imagine', unit='chunk', disable=not progress)
     for start in range(0, len(clips), batch_size):
         batch = clips[start:start + batch_size]
+        observed = np.stack([clip.images[0, :views] for clip in batch])
         with torch.no_grad():
-            first = model.encode_views(torch.from_numpy(np.stack(
-                [clip.images[0] for clip in batch])).permute(0, 1, 4, 2, 3).to(model.device))
+            first = model.encode_views(
+                torch.from_numpy(observed).permute(0, 1, 4, 2, 3).to(model.device))
         memories = []
         for index, clip in enumerate(batch):
             memory = FrameMemory(capacity=1 + chunks * step)
@@ -150,7 +152,8 @@ def vae_reconstruction(model: CtrlWorldModel, clips: Sequence[Clip], frames: int
     """Recorded frames 1..T through the model's autoencoder [N, T, V, H, W, 3]."""
     out = []
     for clip in clips:
-        images = torch.from_numpy(clip.images[1:frames + 1]).permute(0, 1, 4, 2, 3)
+        recorded = clip.images[1:frames + 1, :model.config.num_views]
+        images = torch.from_numpy(recorded).permute(0, 1, 4, 2, 3)
         with torch.no_grad():
             latents = model.encode_views(images.to(model.device))
             out.append(_to_uint8(model.decode_views(latents[None])[0]))
@@ -159,7 +162,11 @@ def vae_reconstruction(model: CtrlWorldModel, clips: Sequence[Clip], frames: int
 
 def score(predictions: Dict[str, np.ndarray], clips: Sequence[Clip],
           views: Sequence[str] = VIEW_NAMES) -> Dict:
-    """Return the metrics JSON: per method, per view and mean over views (see module doc)."""
+    """Return the metrics JSON: per method, per view and mean over views (see module doc).
+
+    A method predicting fewer views (a single-view model) has None for the views it lacks
+    and its mean is over its own views.
+    """
     methods = {}
     for name, predicted in predictions.items():
         frames = predicted.shape[1]
@@ -169,7 +176,7 @@ def score(predictions: Dict[str, np.ndarray], clips: Sequence[Clip],
             truth = _to_float(clip.images[1:frames + 1])  # [T, V, 3, H, W]
             first = _to_float(clip.images[0])
             guess = _to_float(clip_prediction)
-            for view_index, view in enumerate(views):
+            for view_index, view in enumerate(views[:guess.shape[1]]):
                 mask = moving_mask(truth[:, view_index], first[view_index])
                 values = clip_metrics(guess[:, view_index], truth[:, view_index], mask)
                 for metric, value in values.items():

@@ -300,6 +300,8 @@ class WorldModelConfig:
     condition channels of the history frames (reference default: False, the condition frame
     is concatenated to every frame). ``fps``, ``motion_bucket_id`` and
     ``noise_aug_strength`` are SVD's added time ids (the reference trains with 7, 127, 0.0).
+    ``frame_conditioning`` False is the paper's ablation without frame-level conditioning:
+    every frame gets the same token, the mean of the chunk's frame tokens.
     """
 
     name: str
@@ -325,6 +327,7 @@ class WorldModelConfig:
     train_p_std: float = 1.6
     history_condition_zero: bool = False
     future_includes_current: bool = True
+    frame_conditioning: bool = True
 
     def __post_init__(self):
         """Validate the fields; raise ValueError quoting the bad value."""
@@ -354,7 +357,7 @@ class WorldModelConfig:
         _check_float(name, 'condition_dropout', self.condition_dropout, 0.0, 1.0)
         _check_float(name, 'train_p_mean', self.train_p_mean)
         _check_float(name, 'train_p_std', self.train_p_std, minimum=0.0)
-        for flag in ('history_condition_zero', 'future_includes_current'):
+        for flag in ('history_condition_zero', 'future_includes_current', 'frame_conditioning'):
             if not isinstance(getattr(self, flag), bool):
                 _fail(name, flag, getattr(self, flag), 'a bool')
         latent = self.vae.latent_channels
@@ -513,10 +516,22 @@ def _tiny_config() -> WorldModelConfig:
     )
 
 
+def _ablation(name: str, **changes: Any) -> Callable[[], WorldModelConfig]:
+    """Return the factory of an ablation of ``default`` (same size, same training)."""
+    def build() -> WorldModelConfig:
+        return dataclasses.replace(_default_config(), name=name, **changes)
+    build.__doc__ = f'Return the {name} ablation of the default config: {changes}.'
+    return build
+
+
 _REGISTRY: Mapping[str, Callable[[], WorldModelConfig]] = types.MappingProxyType({
     'svd': _svd_config,
     'default': _default_config,
     'tiny': _tiny_config,
+    # The paper's ablations of the default model (quality evaluation, issue 6).
+    'default_no_memory': _ablation('default_no_memory', num_history=1),
+    'default_chunk_token': _ablation('default_chunk_token', frame_conditioning=False),
+    'default_single_view': _ablation('default_single_view', num_views=1),
 })
 
 

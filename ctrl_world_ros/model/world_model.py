@@ -208,9 +208,13 @@ class CtrlWorldModel(nn.Module):
         """Return frame tokens [B, F, D] for raw poses [B, F, 7] (xyz m, euler rad, gripper).
 
         ``text_embedding`` [B, 512] (CLIP ``text_embeds``) is added to every token; only
-        allowed when text conditioning is enabled.
+        allowed when text conditioning is enabled. Without ``frame_conditioning`` every
+        frame gets the mean token of the chunk (the ablation).
         """
-        return self.action_encoder(poses, text_embedding)
+        tokens = self.action_encoder(poses, text_embedding)
+        if not self.config.frame_conditioning:
+            tokens = tokens.mean(dim=1, keepdim=True).expand_as(tokens)
+        return tokens
 
     @staticmethod
     def unconditional_tokens(tokens: torch.Tensor) -> torch.Tensor:

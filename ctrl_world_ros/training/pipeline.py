@@ -32,15 +32,32 @@ from ctrl_world_ros.training.trainer import init_distributed, train_world_model
 from ctrl_world_ros.training.vae import train_vae
 
 
-def _initial_model(recipe: Recipe, init: Optional[Path]) -> CtrlWorldModel:
+def initial_model(recipe: Recipe, init: Optional[Path],
+                  vae_from: Optional[Path]) -> CtrlWorldModel:
+    """Return the model a run starts from: ``init``, or the recipe's config (+ ``vae_from``)."""
     if init is not None:
         return load_checkpoint(init)
+    if recipe.vae is None and vae_from is None:
+        raise ValueError(f'recipe {recipe.name!r} trains no VAE: pass --vae-from (the vae/ '
+                         'folder of a default run) or --init')
     torch.manual_seed(recipe.train.seed)
-    return CtrlWorldModel(get_config(recipe.model_config))
+    model = CtrlWorldModel(get_config(recipe.model_config))
+    if vae_from is None:
+        return model
+    source = load_checkpoint(vae_from)
+    if source.config.vae != replace(model.config.vae,
+                                    scaling_factor=source.config.vae.scaling_factor):
+        raise ValueError(f'{vae_from}: its VAE is not the {recipe.model_config!r} VAE')
+    config = replace(model.config, vae=source.config.vae)
+    adopted = CtrlWorldModel(config)
+    adopted.load_state_dict(model.state_dict())
+    adopted.vae.load_state_dict(source.vae.state_dict())
+    return adopted
 
 
 def prepare_model(recipe: Recipe, data: Sequence, out: Path, init: Optional[Path] = None,
-                  workers: int = 1, progress: bool = True) -> Path:
+                  workers: int = 1, progress: bool = True,
+                  vae_from: Optional[Path] = None) -> Path:
     """Run the cache and VAE stages; return the path of the latent cache."""
     frames_folder = out / 'frames'
     vae_folder = out / 'vae'
@@ -48,7 +65,7 @@ def prepare_model(recipe: Recipe, data: Sequence, out: Path, init: Optional[Path
     if vae_folder.is_dir():
         model = load_checkpoint(vae_folder)
     else:
-        model = _initial_model(recipe, init)
+        model = initial_model(recipe, init, vae_from)
     config = model.config
     if (frames_folder / 'episodes.json').is_file():
         frames = load_frame_cache(frames_folder)
@@ -78,7 +95,7 @@ def prepare_model(recipe: Recipe, data: Sequence, out: Path, init: Optional[Path
 
 def run_recipe(recipe: Recipe, data: Sequence, out, device: str = 'cpu',
                init: Optional[Path] = None, steps: Optional[int] = None, workers: int = 1,
-               progress: bool = True) -> Path:
+               progress: bool = True, vae_from: Optional[Path] = None) -> Path:
     """Run every stage of ``recipe`` on ``data`` (episode files or folders) into ``out``.
 
     Args:
@@ -90,6 +107,7 @@ def run_recipe(recipe: Recipe, data: Sequence, out, device: str = 'cpu',
         steps: override the recipe's diffusion steps.
         workers: processes reading episodes for the frame cache.
         progress: show progress bars.
+        vae_from: take the (trained) VAE of this checkpoint folder instead of training one.
 
     Returns:
         the final checkpoint folder.
@@ -101,7 +119,7 @@ def run_recipe(recipe: Recipe, data: Sequence, out, device: str = 'cpu',
         recipe = replace(recipe, train=replace(recipe.train, steps=steps))
     parallel = init_distributed(torch.device(device))
     if parallel.main:
-        latents_path = prepare_model(recipe, data, out, init, workers, progress)
+        latents_path = prepare_model(recipe, data, out, init, workers, progress, vae_from)
     if parallel.world_size > 1:
         dist.barrier()
     latents_path = out / 'latents.safetensors'

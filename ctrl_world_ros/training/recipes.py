@@ -5,7 +5,9 @@ trained from scratch on the synthetic simulator dataset (``ctrl-world sim genera
 with the recipe's dataset settings), VAE first, then the diffusion model on cached
 latents. ``svd_finetune`` fine-tunes the official-size model (imported with
 ``ctrl-world model import-official``) with the reference's optimiser settings. ``tiny``
-exercises every stage in seconds (tests, smoke runs).
+exercises every stage in seconds (tests, smoke runs). The ``ablation_*`` recipes train the
+paper's ablations of ``default`` with its data and budget and its VAE (``--vae-from``):
+no memory (the current frame only), one pose token per chunk, a single view.
 """
 
 from dataclasses import dataclass, field
@@ -38,13 +40,27 @@ class Recipe:
     train: TrainConfig = field(default_factory=TrainConfig)
 
 
+def _default_train(**changes) -> TrainConfig:
+    settings = {'steps': 3000, 'batch_size': 8, 'learning_rate': 3e-4, 'warmup_steps': 100,
+                'ema_decay': 0.995, 'checkpoint_every': 250, 'validate_every': 1000}
+    return TrainConfig(**{**settings, **changes})
+
+
 def _default() -> Recipe:
     return Recipe(
         name='default', model_config='default',
         dataset=DatasetConfig(episodes=1200, seed=0),
         vae=VAETrainConfig(steps=1500, batch_size=32, learning_rate=1e-3),
-        train=TrainConfig(steps=2000, batch_size=8, learning_rate=3e-4, warmup_steps=100,
-                          ema_decay=0.995, checkpoint_every=250, validate_every=1000))
+        train=_default_train())
+
+
+def _ablation(name: str, model_config: str, **train_changes) -> Callable[[], Recipe]:
+    """An ablation of ``default``: same data and budget, the default run's VAE (--vae-from)."""
+    def build() -> Recipe:
+        return Recipe(name=name, model_config=model_config,
+                      dataset=DatasetConfig(episodes=1200, seed=0), vae=None,
+                      train=_default_train(**train_changes))
+    return build
 
 
 def _svd_finetune() -> Recipe:
@@ -67,6 +83,10 @@ RECIPES: Mapping[str, Callable[[], Recipe]] = MappingProxyType({
     'default': _default,
     'svd_finetune': _svd_finetune,
     'tiny': _tiny,
+    'ablation_no_memory': _ablation('ablation_no_memory', 'default_no_memory',
+                                    history_indices=(-1,)),
+    'ablation_chunk_token': _ablation('ablation_chunk_token', 'default_chunk_token'),
+    'ablation_single_view': _ablation('ablation_single_view', 'default_single_view'),
 })
 
 

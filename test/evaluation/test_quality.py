@@ -1,5 +1,6 @@
 """Quality evaluation: metrics, the open-loop rollout, and the evaluate CLI end to end."""
 
+from dataclasses import replace
 import json
 
 import numpy as np
@@ -79,3 +80,17 @@ def test_evaluate_quality_cli_writes_the_reports(sim_dataset, tmp_path, capsys):
     assert main(['evaluate', 'quality', '--episodes', str(sim_dataset), '--model', 'tiny',
                  '--chunks', '500', '--out', str(out), '--quiet']) == 2
     assert 'no episode has' in capsys.readouterr().err
+
+
+def test_a_single_view_model_is_scored_on_its_view(sim_dataset):
+    torch.manual_seed(0)
+    model = CtrlWorldModel(replace(get_config('tiny'), num_views=1)).eval()
+    frames = new_frames_per_chunk(model)
+    clips, _ = load_clips(find_episodes([sim_dataset]), model.config.view_height,
+                          model.config.view_width, frames)
+    predicted = imagine(model, clips[:2], 1, HistoryConfig(indices=(0, -1)),
+                        get_sampler_preset('fast'), progress=False)
+    assert predicted.shape[2] == 1
+    table = score({'single': predicted}, clips[:2])['methods']['single']
+    assert table['wrist']['psnr'] is None and table['exterior_1']['psnr'] is not None
+    assert table['mean']['psnr'] == pytest.approx(table['exterior_1']['psnr'])

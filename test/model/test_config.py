@@ -27,11 +27,22 @@ def test_json_and_dict_round_trip_exactly(name):
 
 
 def test_registry_names_and_typo_hint():
-    assert set(config_names()) == {'svd', 'default', 'tiny'}
+    assert set(config_names()) == {'svd', 'default', 'tiny', 'default_no_memory',
+                                   'default_chunk_token', 'default_single_view'}
     with pytest.raises(ValueError, match="did you mean 'default'"):
         get_config('defualt')
     with pytest.raises(ValueError, match='unknown world model config'):
         get_config('zzzzzz')
+
+
+def test_ablations_change_one_thing_of_default():
+    default = get_config('default').to_dict()
+    for name, field, value in (('default_no_memory', 'num_history', 1),
+                               ('default_chunk_token', 'frame_conditioning', False),
+                               ('default_single_view', 'num_views', 1)):
+        ablation = get_config(name).to_dict()
+        changed = {key for key in default if default[key] != ablation[key]}
+        assert changed == {'name', field} and ablation[field] == value
 
 
 def test_svd_config_matches_the_reference_sizes():

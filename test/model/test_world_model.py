@@ -365,3 +365,13 @@ def test_default_config_builds_and_denoises():
     with pytest.raises(AttributeError):
         package.not_a_name
     assert cfg.frame_token_dim == inputs['tokens'].shape[-1]
+
+
+def test_without_frame_conditioning_every_frame_gets_the_chunk_token():
+    torch.manual_seed(0)
+    model = CtrlWorldModel(dataclasses.replace(get_config('tiny'), frame_conditioning=False))
+    poses = torch.rand(2, model.config.num_frames, 7)
+    tokens = model.pose_tokens(poses)
+    torch.testing.assert_close(tokens, tokens[:, :1].expand_as(tokens))
+    framewise = CtrlWorldModel(get_config('tiny')).pose_tokens(poses)
+    assert not torch.allclose(framewise, framewise[:, :1].expand_as(framewise))

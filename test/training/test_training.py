@@ -1,5 +1,6 @@
 """VAE stage, latent cache, diffusion trainer (resume, EMA, DDP) and the train CLI."""
 
+from dataclasses import replace
 import json
 import os
 import subprocess
@@ -11,9 +12,11 @@ import torch
 
 from ctrl_world_ros.cli.main import main
 from ctrl_world_ros.data.latent_cache import build_latent_cache, load_latent_cache
-from ctrl_world_ros.model.checkpoint import load_checkpoint, read_metadata
+from ctrl_world_ros.model.checkpoint import load_checkpoint, read_metadata, save_checkpoint
 from ctrl_world_ros.model.config import get_config
 from ctrl_world_ros.model.world_model import CtrlWorldModel
+from ctrl_world_ros.training.pipeline import initial_model
+from ctrl_world_ros.training.recipes import get_recipe
 from ctrl_world_ros.training.trainer import (
     latest_checkpoint, STATE_FILE, train_world_model, TrainConfig, WindowSampler)
 from ctrl_world_ros.training.vae import measure_scaling_factor, train_vae, VAETrainConfig
@@ -159,3 +162,21 @@ def test_torchrun_two_cpu_processes_gloo(sim_dataset, tmp_path):
     metadata = read_metadata(out / 'diffusion' / 'final')
     assert metadata['user']['world_size'] == 2
     assert metadata['user']['step'] == 4
+
+
+def test_ablation_recipes_reuse_a_trained_vae(tmp_path):
+    recipe = get_recipe('ablation_single_view')
+    with pytest.raises(ValueError, match='--vae-from'):
+        initial_model(recipe, None, None)
+    source_config = get_config('default')
+    source_config = replace(source_config, vae=replace(source_config.vae, scaling_factor=0.7))
+    torch.manual_seed(3)
+    source = CtrlWorldModel(source_config)
+    save_checkpoint(source, tmp_path / 'vae')
+    model = initial_model(recipe, None, tmp_path / 'vae')
+    assert model.config.num_views == 1 and model.config.vae.scaling_factor == 0.7
+    for name, tensor in source.vae.state_dict().items():
+        torch.testing.assert_close(model.vae.state_dict()[name], tensor)
+    with pytest.raises(ValueError, match='not the'):
+        save_checkpoint(_model(), tmp_path / 'tiny_vae')
+        initial_model(recipe, None, tmp_path / 'tiny_vae')
