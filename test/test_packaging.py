@@ -71,3 +71,5 @@ def test_wheel_declares_console_entry_points(wheel):
     (entry_points,) = [n for n in wheel.namelist() if n.endswith('entry_points.txt')]
     text = wheel.read(entry_points).decode()
     assert 'ctrl-world = ctrl_world_ros.cli.main:main' in text
+    assert 'world_model_node = ctrl_world_ros.ros.world_model_node:main' in text
+    assert 'sim_robot_node = ctrl_world_ros.ros.sim_robot_node:main' in text

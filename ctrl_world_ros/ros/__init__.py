@@ -1,5 +1,7 @@
-"""The ROS 2 layer: the world-model node, its settings, recorder, conversions and demo.
+"""The ROS 2 layer: the robot nodes (world model, simulator), settings, recorder, demo.
 
-The only modules of the package that import rclpy (``node_config`` and
-``world_model_setup`` are plain Python and usable without a ROS graph).
+The only modules of the package that import rclpy (``node_config``, ``sim_robot_config``
+and ``world_model_setup`` are plain Python and usable without a ROS graph). What both robot
+nodes share (parameters, interface, command checks, chunking, recording) is in
+``robot_interface``.
 """

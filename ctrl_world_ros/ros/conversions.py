@@ -1,6 +1,6 @@
-"""ROS message <-> numpy conversions of the world-model node (no node logic).
+"""ROS message <-> numpy conversions of the robot nodes (no node logic).
 
-Outputs: camera images (rgb8 / bgra8), a pinhole ``CameraInfo`` for a view size,
+Outputs: camera images (rgb8 / bgra8), a pinhole ``CameraInfo`` (stand-in or given K),
 ``JointState``, ``PoseStamped`` from xyz + scipy euler 'xyz', ``Clock``, stamps.
 Inputs: ``Float64MultiArray`` and ``JointTrajectory`` commands to float64 arrays
 (shape checks are left to the command buffer, which refuses wrong lengths and NaN / Inf
@@ -91,9 +91,16 @@ def pinhole_intrinsics(height: int, width: int,
     return np.array([[focal, 0.0, width / 2.0], [0.0, focal, height / 2.0], [0.0, 0.0, 1.0]])
 
 
-def camera_info_message(height: int, width: int, time_ns: int, frame_id: str) -> CameraInfo:
-    """Return the stand-in ``CameraInfo`` of a rectified view (see ``HORIZONTAL_FOV_DEG``)."""
-    k = pinhole_intrinsics(height, width)
+def camera_info_message(height: int, width: int, time_ns: int, frame_id: str,
+                        k: Optional[np.ndarray] = None) -> CameraInfo:
+    """Return the ``CameraInfo`` of a rectified pinhole view (no distortion, R = I).
+
+    ``k`` is the 3x3 camera matrix (a simulator's true one); None gives the stand-in of
+    ``HORIZONTAL_FOV_DEG`` (a world model has no calibration).
+    """
+    k = pinhole_intrinsics(height, width) if k is None else np.asarray(k, np.float64)
+    if k.shape != (3, 3):
+        raise ValueError(f'k must be a 3x3 camera matrix, got shape {k.shape}')
     projection = np.zeros((3, 4))
     projection[:, :3] = k
     return CameraInfo(header=header(time_ns, frame_id), height=height, width=width,

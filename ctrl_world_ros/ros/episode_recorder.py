@@ -1,9 +1,9 @@
-"""Record what the world-model node publishes and receives: one MCAP file per episode.
+"""Record what a robot node publishes and receives: one MCAP file per episode.
 
 Messages are serialised with ``rclpy.serialization.serialize_message`` and written as raw
 CDR bytes by :class:`ctrl_world_ros.bag.EpisodeWriter`, stamped with the episode's
 simulated time, so a file holds byte for byte the messages that went over the wire.
-Thread-safe: the node records from its executor threads and its prediction worker.
+Thread-safe: a node records from its executor threads and its worker thread.
 """
 
 from dataclasses import dataclass
@@ -47,9 +47,14 @@ class EpisodeRecorder:
     """Writes the node's episodes into ``folder``, one file per episode."""
 
     def __init__(self, folder: PathLike, topics: Sequence[RecordedTopic],
-                 attachments: Optional[Dict[str, bytes]] = None):
-        """Create ``folder`` if needed; ``attachments`` (name -> YAML bytes) go in every file."""
+                 attachments: Optional[Dict[str, bytes]] = None,
+                 labeller: str = 'world_model_node'):
+        """Create ``folder`` if needed; ``attachments`` (name -> YAML bytes) go in every file.
+
+        ``labeller`` is written as the labeller of the outcomes given to :meth:`close_episode`.
+        """
         self._folder = Path(folder).expanduser()
+        self._labeller = labeller
         self._folder.mkdir(parents=True, exist_ok=True)
         self._topics = tuple(topics)
         self._attachments = dict(attachments or {})
@@ -110,4 +115,4 @@ class EpisodeRecorder:
             writer, self._writer = self._writer, None
         if writer is None:
             return None
-        return writer.close(outcome=outcome, labeller='world_model_node' if outcome else '')
+        return writer.close(outcome=outcome, labeller=self._labeller if outcome else '')

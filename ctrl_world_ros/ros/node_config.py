@@ -1,10 +1,15 @@
-"""Settings of the world-model node: one typed, frozen dataclass = the ROS parameters.
+"""Settings of the robot nodes: typed, frozen dataclasses = the ROS parameters (no rclpy).
 
-:class:`WorldModelNodeConfig` is the single source of truth for the node's parameter names,
-defaults and descriptions: the node declares one ROS parameter per field (with the
-field's description), ``config/world_model_node.yaml`` lists every field, and
-``msg_docs/world_model_node.md`` documents every field (a test checks all three agree).
-No rclpy here: the dataclass is usable from scripts and tests without a ROS graph.
+:class:`RobotNodeConfig` is the base of every node's settings: it coerces the ROS parameter
+types, validates the settings the robot nodes share (robot, command batching, outputs,
+topics) and derives from the dataclass fields the parameter names, defaults, descriptions,
+the ROS parameters YAML file and the Markdown parameter table of the node's doc.
+:class:`WorldModelNodeConfig` is the world-model node's: the single source of truth for its
+parameter names, defaults and descriptions: the node declares one ROS parameter per field
+(with the field's description), ``config/world_model_node.yaml`` lists every field, and
+``msg_docs/world_model_node.md`` documents every field (a test checks all three agree). The
+simulator robot node's settings (``sim_robot_config.SimRobotNodeConfig``) are built the same
+way. No rclpy here: the dataclasses are usable from scripts and tests without a ROS graph.
 
 Topic names: every name is a parameter; an empty name takes the name of the selected
 ``topic_preset`` ('droid': the DROID interface names, 'zed': the ZED ROS 2 wrapper's
@@ -12,14 +17,20 @@ camera names for the three views). Camera-info topics default to the ``camera_in
 sibling of their image topic.
 """
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
+import difflib
 import math
 import textwrap
 from types import MappingProxyType
 import typing
-from typing import Any, Dict, Mapping, Optional, Tuple
+from typing import Any, ClassVar, Dict, Mapping, Optional, Tuple
 
 import yaml
+
+
+class SetupError(RuntimeError):
+    """A node cannot start: a bad parameter value, model, simulator or initial observation."""
+
 
 VIEWS = ('exterior_1', 'exterior_2', 'wrist')
 """Camera views, in the order of the model's views."""
@@ -27,16 +38,21 @@ VIEWS = ('exterior_1', 'exterior_2', 'wrist')
 MODEL_CONFIG_NAMES = ('default', 'svd', 'tiny')
 """World-model configuration names accepted by ``model`` (ctrl_world_ros.model.config)."""
 
-CHOICES: Mapping[str, Tuple[str, ...]] = MappingProxyType({
-    'sampler_preset': ('fast', 'official', 'accurate'),
-    'history_mode': ('stride', 'pose'),
-    'frame_fill': ('hold', 'interpolate'),
+SHARED_CHOICES: Mapping[str, Tuple[str, ...]] = MappingProxyType({
     'velocity_units': ('droid', 'rad_s'),
     'robot_model': ('fr3', 'panda'),
     'image_encoding': ('rgb8', 'bgra8'),
     'topic_preset': ('droid', 'zed'),
 })
-"""Allowed values of the string parameters that take one of a fixed set."""
+"""Allowed values of the fixed-set string parameters every robot node has."""
+
+CHOICES: Mapping[str, Tuple[str, ...]] = MappingProxyType({
+    'sampler_preset': ('fast', 'official', 'accurate'),
+    'history_mode': ('stride', 'pose'),
+    'frame_fill': ('hold', 'interpolate'),
+    **SHARED_CHOICES,
+})
+"""Allowed values of the world-model node's string parameters that take one of a fixed set."""
 
 AUTO_PREFIX = 'auto'
 """``joint_prefix`` value meaning '<robot_model>_' (e.g. 'fr3_')."""
@@ -84,8 +100,69 @@ def camera_info_sibling(image_topic: str) -> str:
     return f'{head}/camera_info' if head or image_topic.startswith('/') else 'camera_info'
 
 
-def _param(default: Any, description: str) -> Any:
+def param(default: Any, description: str) -> Any:
+    """Return a dataclass field that is one ROS parameter: its default and description."""
     return field(default=default, metadata={'description': description})
+
+
+_SHARED_PARAMETERS: Mapping[str, Tuple[Any, str]] = MappingProxyType({
+    'robot_model': ('fr3', "arm model: 'fr3' or 'panda' (joint limits)"),
+    'joint_prefix': (
+        AUTO_PREFIX, "joint and link name prefix; 'auto' = '<robot_model>_' (e.g. 'fr3_'), "
+        "'' = no prefix"),
+    'velocity_units': (
+        'droid', "joint velocity units of the commands: 'droid' (normalised, [-1, 1], "
+        "0.2 rad per step per unit) or 'rad_s'"),
+    'max_episode_steps': (
+        0, 'control steps after which the episode stops accepting commands until '
+        '~/reset (0 = no limit)'),
+    'image_encoding': (
+        'rgb8', "encoding of the published images: 'rgb8' or 'bgra8' (what the ZED wrapper "
+        'publishes)'),
+    'sim_epoch_s': (
+        0.0, "simulated time of the first episode's step 0, s (sim time never goes back)"),
+    'idle_clock_period_s': (
+        0.1, 'wall-clock period, s, at which /clock repeats the current sim time while no '
+        'chunk is published (for late-joining use_sim_time clients; 0 = off)'),
+    'record_folder': ('', "folder of the per-episode MCAP files ('' = no recording)"),
+    'topic_preset': (
+        'droid', "names of the topics left empty: 'droid' or 'zed' (ZED-wrapper camera "
+        'names)'),
+    'joint_velocity_topic': (
+        '', 'input std_msgs/Float64MultiArray [7]: one step of joint velocities'),
+    'gripper_topic': (
+        '', 'input std_msgs/Float64MultiArray [1]: gripper position, 0 open .. 1 closed'),
+    'action_topic': (
+        '', 'input std_msgs/Float64MultiArray [8]: DROID action (7 velocities + gripper)'),
+    'action_chunk_topic': (
+        '', 'input trajectory_msgs/JointTrajectory: a whole chunk of <= chunk_steps steps'),
+    'exterior_1_image_topic': ('', 'output sensor_msgs/Image of view exterior_1'),
+    'exterior_2_image_topic': ('', 'output sensor_msgs/Image of view exterior_2'),
+    'wrist_image_topic': ('', 'output sensor_msgs/Image of the wrist view'),
+    'exterior_1_camera_info_topic': (
+        '', "output sensor_msgs/CameraInfo of exterior_1 ('' = camera_info beside the image)"),
+    'exterior_2_camera_info_topic': (
+        '', "output sensor_msgs/CameraInfo of exterior_2 ('' = camera_info beside the image)"),
+    'wrist_camera_info_topic': (
+        '', "output sensor_msgs/CameraInfo of the wrist view ('' = camera_info beside the "
+        'image)'),
+    'joint_states_topic': (
+        '', 'output sensor_msgs/JointState: 7 arm joints + the finger joint'),
+    'cartesian_pose_topic': (
+        '', 'output geometry_msgs/PoseStamped: the flange pose in the base frame'),
+    'clock_topic': ('', 'output rosgraph_msgs/Clock: the simulated time'),
+})
+
+
+def shared(name: str) -> Any:
+    """Return the field of a parameter every robot node has, with the same default and text.
+
+    Every robot node's settings must also have ``chunk_steps``, ``chunk_timeout_s``,
+    ``max_queued_steps``, ``realtime_pacing``, ``output_height``, ``output_width`` and
+    ``instruction_topic``, whose descriptions differ between the nodes.
+    """
+    default, description = _SHARED_PARAMETERS[name]
+    return param(default, description)
 
 
 @dataclass(frozen=True)
@@ -105,141 +182,39 @@ class TopicNames:
 
 
 @dataclass(frozen=True)
-class WorldModelNodeConfig:
-    """Every setting of the world-model node; each field is one ROS parameter.
+class RobotNodeConfig:
+    """Base of the robot nodes' settings; each field of a subclass is one ROS parameter.
 
-    The field descriptions (``dataclasses.fields(...)[i].metadata['description']``) are the
-    parameter descriptions. Validation happens on construction and raises ValueError
-    quoting the bad value.
+    A subclass is a frozen dataclass whose fields are made with :func:`param` or
+    :func:`shared`; the field descriptions are the parameter descriptions. On construction
+    the ROS parameter types are coerced (ints for doubles, empty lists) and every field is
+    validated (:meth:`_check` is the subclass's part), raising ValueError quoting the bad
+    value. Every robot node has the fields of :func:`shared` plus ``chunk_steps``,
+    ``chunk_timeout_s``, ``max_queued_steps``, ``realtime_pacing``, ``output_height``,
+    ``output_width`` and ``instruction_topic``.
     """
 
-    # model and sampling
-    model: str = _param(
-        'default',
-        "world model: a config name ('default', 'tiny', 'svd': RANDOM untrained weights, "
-        'logged as an error on every reset) or a checkpoint folder (config.json + '
-        'model.safetensors)')
-    device: str = _param('cpu', "torch device of the model: 'cpu', 'cuda', 'cuda:1', ...")
-    torch_threads: int = _param(0, 'torch CPU threads (0 = torch default)')
-    sampler_preset: str = _param(
-        'fast', "diffusion sampler preset: 'fast' (8 Euler steps), 'official' (50 Euler "
-        "steps, as Ctrl-World) or 'accurate' (25 Heun steps)")
-    steps: int = _param(0, "sampler steps (0 = the preset's)")
-    guidance: float = _param(
-        0.0, 'classifier-free guidance weight of the last future frame, >= 1 (0 = the '
-        "preset's; 1 = no guidance)")
-    history_mode: str = _param(
-        'stride', "history frames: 'stride' (fixed indices into the frame memory, as the "
-        "reference code) or 'pose' (retrieval by pose, as the paper)")
-    frame_fill: str = _param(
-        'hold', "images of the control steps between predicted 5 Hz frames: 'hold' or "
-        "'interpolate'")
-    adapter: str = _param(
-        'tracking', "joint-velocity -> joint-position adapter: 'tracking' (fitted lag model), "
-        "'naive' (DROID target integration), 'mlp', 'tracking:PATH', 'mlp:PATH' or "
-        "'official:PATH' (the official Ctrl-World adapter weights)")
-    seed: int = _param(0, 'random seed; episode k (1, 2, ...) uses seed + k - 1')
-    # robot
-    robot_model: str = _param('fr3', "arm model: 'fr3' or 'panda' (joint limits)")
-    joint_prefix: str = _param(
-        AUTO_PREFIX, "joint and link name prefix; 'auto' = '<robot_model>_' (e.g. 'fr3_'), "
-        "'' = no prefix")
-    # commands
-    chunk_steps: int = _param(15, 'control steps per predicted chunk (15 = 1 s at 15 Hz)')
-    chunk_timeout_s: float = _param(
-        0.5, 'a partial chunk is predicted after this long (wall clock, s) without commands')
-    max_queued_steps: int = _param(
-        150, 'bound on the command steps waiting for prediction; further commands are '
-        'refused with a warning')
-    velocity_units: str = _param(
-        'droid', "joint velocity units of the commands: 'droid' (normalised, [-1, 1], "
-        "0.2 rad per step per unit) or 'rad_s'")
-    max_episode_steps: int = _param(
-        0, 'control steps after which the episode stops accepting commands until '
-        '~/reset (0 = no limit)')
-    # initial observation
-    initial_observation: str = _param(
-        '', 'where episodes start: a DROID-format annotation JSON (frame initial_frame) or '
-        "an MCAP episode (its first images and joint state); '' = initial_images, or a "
-        'neutral grey scene at the DROID reset pose (with a warning)')
-    initial_frame: int = _param(0, 'video frame of the DROID annotation to start from')
-    initial_images: Tuple[str, ...] = _param(
-        (), 'three image files (exterior_1, exterior_2, wrist) to start from, with '
-        'initial_joints and initial_gripper')
-    initial_joints: Tuple[float, ...] = _param(
-        (), 'initial joint positions [7], rad, for initial_images or the neutral scene '
-        '(empty = the DROID reset pose)')
-    initial_gripper: float = _param(
-        0.0, 'initial gripper position, 0 open .. 1 closed, for initial_images or the '
-        'neutral scene')
-    instruction: str = _param(
-        '', 'language instruction of the first episode (the latest message on '
-        'instruction_topic replaces it from the next reset on)')
-    # outputs
-    image_encoding: str = _param(
-        'rgb8', "encoding of the published images: 'rgb8' or 'bgra8' (what the ZED wrapper "
-        'publishes)')
-    output_height: int = _param(
-        0, "published image height, px (0 = the model's view height; set both or neither)")
-    output_width: int = _param(
-        0, "published image width, px (0 = the model's view width; set both or neither)")
-    realtime_pacing: bool = _param(
-        False, "publish a chunk's steps 1/15 s apart in wall-clock time (false = as a "
-        'burst as soon as the chunk is predicted)')
-    sim_epoch_s: float = _param(
-        0.0, "simulated time of the first episode's step 0, s (sim time never goes back)")
-    idle_clock_period_s: float = _param(
-        0.1, 'wall-clock period, s, at which /clock repeats the current sim time while no '
-        'chunk is published (for late-joining use_sim_time clients; 0 = off)')
-    record_folder: str = _param(
-        '', "folder of the per-episode MCAP files ('' = no recording)")
-    # topics
-    topic_preset: str = _param(
-        'droid', "names of the topics left empty: 'droid' or 'zed' (ZED-wrapper camera "
-        'names)')
-    joint_velocity_topic: str = _param(
-        '', 'input std_msgs/Float64MultiArray [7]: one step of joint velocities')
-    gripper_topic: str = _param(
-        '', 'input std_msgs/Float64MultiArray [1]: gripper position, 0 open .. 1 closed')
-    action_topic: str = _param(
-        '', 'input std_msgs/Float64MultiArray [8]: DROID action (7 velocities + gripper)')
-    action_chunk_topic: str = _param(
-        '', 'input trajectory_msgs/JointTrajectory: a whole chunk of <= chunk_steps steps')
-    instruction_topic: str = _param(
-        '', 'input std_msgs/String (transient local): the language instruction')
-    exterior_1_image_topic: str = _param('', 'output sensor_msgs/Image of view exterior_1')
-    exterior_2_image_topic: str = _param('', 'output sensor_msgs/Image of view exterior_2')
-    wrist_image_topic: str = _param('', 'output sensor_msgs/Image of the wrist view')
-    exterior_1_camera_info_topic: str = _param(
-        '', "output sensor_msgs/CameraInfo of exterior_1 ('' = camera_info beside the image)")
-    exterior_2_camera_info_topic: str = _param(
-        '', "output sensor_msgs/CameraInfo of exterior_2 ('' = camera_info beside the image)")
-    wrist_camera_info_topic: str = _param(
-        '', "output sensor_msgs/CameraInfo of the wrist view ('' = camera_info beside the "
-        'image)')
-    joint_states_topic: str = _param(
-        '', 'output sensor_msgs/JointState: 7 arm joints + the finger joint')
-    cartesian_pose_topic: str = _param(
-        '', 'output geometry_msgs/PoseStamped: the flange pose in the base frame')
-    clock_topic: str = _param('', 'output rosgraph_msgs/Clock: the simulated time')
+    NODE_NAME: ClassVar[str] = ''
+    """The node's default name (the YAML file's top-level key)."""
+    TITLE: ClassVar[str] = ''
+    """The node's name in prose, e.g. 'world-model node'."""
+    CHOICES: ClassVar[Mapping[str, Tuple[str, ...]]] = SHARED_CHOICES
+    """Allowed values of the string parameters that take one of a fixed set."""
+    DYNAMIC: ClassVar[Tuple[str, ...]] = ()
+    """Parameters that may change while the node runs (all others are read-only)."""
 
     def __post_init__(self):
         """Coerce the ROS parameter types and validate every field."""
         for item in fields(self):
             object.__setattr__(self, item.name,
                                _coerce(item.name, item.type, getattr(self, item.name)))
-        for name, allowed in CHOICES.items():
-            if getattr(self, name) not in allowed:
-                _fail(name, getattr(self, name), f'one of {allowed}')
-        if not self.model.strip():
-            _fail('model', self.model, "a config name (e.g. 'default') or a checkpoint folder")
-        if not self.device.strip():
-            _fail('device', self.device, "a torch device such as 'cpu' or 'cuda'")
-        if not self.adapter.strip():
-            _fail('adapter', self.adapter, "an adapter spec such as 'tracking' or 'official:PATH'")
-        for name in ('torch_threads', 'steps', 'initial_frame', 'max_episode_steps', 'seed'):
-            if getattr(self, name) < 0:
-                _fail(name, getattr(self, name), 'an integer >= 0')
+        for name, allowed in self.CHOICES.items():
+            value = getattr(self, name)
+            if value not in allowed:
+                close = difflib.get_close_matches(value, allowed, n=1)
+                hint = f'; did you mean {close[0]!r}?' if close else ''
+                raise ValueError(f'parameter {name} must be one of {allowed}, got '
+                                 f'{value!r}{hint}')
         if self.chunk_steps < 1:
             _fail('chunk_steps', self.chunk_steps, 'an integer >= 1')
         if self.max_queued_steps < self.chunk_steps:
@@ -247,15 +222,14 @@ class WorldModelNodeConfig:
                   f'at least chunk_steps ({self.chunk_steps})')
         if not self.chunk_timeout_s > 0:
             _fail('chunk_timeout_s', self.chunk_timeout_s, 'a number of seconds > 0')
-        if self.guidance != 0.0 and self.guidance < 1.0:
-            _fail('guidance', self.guidance, "0 (the preset's) or a weight >= 1")
+        if self.max_episode_steps < 0:
+            _fail('max_episode_steps', self.max_episode_steps, 'an integer >= 0')
         if self.sim_epoch_s < 0:
             _fail('sim_epoch_s', self.sim_epoch_s, 'a time >= 0 s')
         if self.idle_clock_period_s < 0:
             _fail('idle_clock_period_s', self.idle_clock_period_s, 'a period >= 0 s')
-        self._check_images()
-        self._check_initial_observation()
-        for name in TOPIC_FIELDS:
+        self._check()
+        for name in TOPIC_FIELDS + self._extra_topic_fields():
             value = getattr(self, name)
             if value and (value != value.strip() or any(c.isspace() for c in value)
                           or value.endswith('/') or '//' in value):
@@ -267,28 +241,12 @@ class WorldModelNodeConfig:
             _fail('joint_prefix', self.joint_prefix,
                   "'auto', '' or letters, digits and underscores (e.g. 'panda_')")
 
-    def _check_images(self) -> None:
-        sizes = (self.output_height, self.output_width)
-        if (0 in sizes and sizes != (0, 0)) or min(sizes) < 0 or 0 < min(sizes) < 8:
-            _fail('output_height/output_width', sizes,
-                  "both 0 (the model's view size) or both >= 8 px")
+    def _check(self) -> None:
+        """Validate the subclass's own fields (raise with :func:`fail`)."""
 
-    def _check_initial_observation(self) -> None:
-        source = self.initial_observation
-        if source and not source.lower().endswith(('.json', '.mcap')):
-            _fail('initial_observation', source,
-                  "'' or the path of a DROID annotation '.json' or an MCAP episode '.mcap'")
-        if self.initial_images and len(self.initial_images) != len(VIEWS):
-            _fail('initial_images', self.initial_images,
-                  f'{len(VIEWS)} image files ({", ".join(VIEWS)}) or none')
-        if source and self.initial_images:
-            _fail('initial_images', self.initial_images,
-                  f'empty when initial_observation is set ({source!r}): choose one source')
-        if self.initial_joints and (len(self.initial_joints) != 7 or not all(
-                math.isfinite(value) for value in self.initial_joints)):
-            _fail('initial_joints', self.initial_joints, '7 finite joint positions (rad) or none')
-        if not 0.0 <= self.initial_gripper <= 1.0:
-            _fail('initial_gripper', self.initial_gripper, 'in [0, 1] (0 open, 1 closed)')
+    def _extra_topic_fields(self) -> Tuple[str, ...]:
+        """Return the names of the subclass's topic fields outside TOPIC_FIELDS."""
+        return ()
 
     @property
     def resolved_joint_prefix(self) -> str:
@@ -313,12 +271,12 @@ class WorldModelNodeConfig:
             cartesian_pose=name('cartesian_pose_topic'), clock=name('clock_topic'))
 
     @classmethod
-    def from_parameters(cls, values: Mapping[str, Any]) -> 'WorldModelNodeConfig':
+    def from_parameters(cls, values: Mapping[str, Any]) -> 'RobotNodeConfig':
         """Build from parameter values by name; unknown names raise ValueError."""
-        known = parameter_names()
+        known = cls.parameter_names()
         unknown = sorted(set(values) - set(known))
         if unknown:
-            raise ValueError(f'unknown world-model node parameters {unknown}; known: '
+            raise ValueError(f'unknown {cls.TITLE} parameters {unknown}; known: '
                              f'{list(known)}')
         return cls(**dict(values))
 
@@ -327,29 +285,243 @@ class WorldModelNodeConfig:
         return {item.name: list(value) if isinstance(value, tuple) else value
                 for item in fields(self) for value in (getattr(self, item.name),)}
 
+    def with_parameters(self, values: Mapping[str, Any]) -> 'RobotNodeConfig':
+        """Return a copy with some parameters changed (validated again)."""
+        unknown = sorted(set(values) - set(self.parameter_names()))
+        if unknown:
+            raise ValueError(f'unknown {self.TITLE} parameters {unknown}')
+        return replace(self, **dict(values))
+
+    @classmethod
+    def parameter_names(cls) -> Tuple[str, ...]:
+        """Return every parameter name, in declaration order."""
+        return tuple(item.name for item in fields(cls))
+
+    @classmethod
+    def parameter_descriptions(cls) -> Dict[str, str]:
+        """Return parameter name -> description."""
+        return {item.name: item.metadata['description'] for item in fields(cls)}
+
+    @classmethod
+    def parameter_defaults(cls) -> Dict[str, Any]:
+        """Return parameter name -> default value (tuples as lists)."""
+        return cls().to_parameters()
+
+    @classmethod
+    def parameter_choices(cls, name: str) -> Optional[Tuple[str, ...]]:
+        """Return the allowed values of parameter ``name``, or None when it is free-form."""
+        return cls.CHOICES.get(name)
+
+    @classmethod
+    def parameters_yaml(cls) -> str:
+        """Return the ROS parameters file of the defaults, each with its description as a comment.
+
+        ``config/<NODE_NAME>.yaml`` is this text (the node's test keeps them equal).
+        """
+        source = cls.__module__.replace('.', '/') + '.py'
+        lines = [f'# Parameters of the {cls.TITLE} (defaults). Generated from',
+                 f'# {source} ({cls.__name__}); the test',
+                 f'# test/ros/test_{cls.NODE_NAME}.py keeps this file and the dataclass equal.',
+                 f'# Use: --ros-args --params-file config/{cls.NODE_NAME}.yaml',
+                 f'{cls.NODE_NAME}:', '  ros__parameters:']
+        descriptions = cls.parameter_descriptions()
+        for name, value in cls.parameter_defaults().items():
+            for line in textwrap.wrap(descriptions[name], width=84):
+                lines.append(f'    # {line}')
+            lines.append(f'    {name}: {_yaml_value(value)}')
+        return '\n'.join(lines) + '\n'
+
+    @classmethod
+    def parameters_markdown(cls) -> str:
+        """Return the Markdown table of every parameter: name, type, default, description.
+
+        ``msg_docs/<NODE_NAME>.md`` holds this table verbatim (the node's test checks it).
+        """
+        rows = ['| Parameter | Type | Default | Description |', '|---|---|---|---|']
+        defaults = cls.parameter_defaults()
+        for item in fields(cls):
+            kind = _TYPE_NAMES.get(item.type) or (
+                'string[]' if typing.get_args(item.type)[0] is str else 'double[]')
+            default = _yaml_value(defaults[item.name]).replace('|', '\\|')
+            description = item.metadata['description'].replace('|', '\\|')
+            rows.append(f'| `{item.name}` | {kind} | `{default}` | {description} |')
+        return '\n'.join(rows) + '\n'
+
+
+@dataclass(frozen=True)
+class WorldModelNodeConfig(RobotNodeConfig):
+    """Every setting of the world-model node; each field is one ROS parameter.
+
+    The field descriptions (``dataclasses.fields(...)[i].metadata['description']``) are the
+    parameter descriptions. Validation happens on construction and raises ValueError
+    quoting the bad value.
+    """
+
+    NODE_NAME: ClassVar[str] = 'world_model_node'
+    TITLE: ClassVar[str] = 'world-model node'
+    CHOICES: ClassVar[Mapping[str, Tuple[str, ...]]] = CHOICES
+
+    # model and sampling
+    model: str = param(
+        'default',
+        "world model: a config name ('default', 'tiny', 'svd': RANDOM untrained weights, "
+        'logged as an error on every reset) or a checkpoint folder (config.json + '
+        'model.safetensors)')
+    device: str = param('cpu', "torch device of the model: 'cpu', 'cuda', 'cuda:1', ...")
+    torch_threads: int = param(0, 'torch CPU threads (0 = torch default)')
+    sampler_preset: str = param(
+        'fast', "diffusion sampler preset: 'fast' (8 Euler steps), 'official' (50 Euler "
+        "steps, as Ctrl-World) or 'accurate' (25 Heun steps)")
+    steps: int = param(0, "sampler steps (0 = the preset's)")
+    guidance: float = param(
+        0.0, 'classifier-free guidance weight of the last future frame, >= 1 (0 = the '
+        "preset's; 1 = no guidance)")
+    history_mode: str = param(
+        'stride', "history frames: 'stride' (fixed indices into the frame memory, as the "
+        "reference code) or 'pose' (retrieval by pose, as the paper)")
+    frame_fill: str = param(
+        'hold', "images of the control steps between predicted 5 Hz frames: 'hold' or "
+        "'interpolate'")
+    adapter: str = param(
+        'tracking', "joint-velocity -> joint-position adapter: 'tracking' (fitted lag model), "
+        "'naive' (DROID target integration), 'mlp', 'tracking:PATH', 'mlp:PATH' or "
+        "'official:PATH' (the official Ctrl-World adapter weights)")
+    seed: int = param(0, 'random seed; episode k (1, 2, ...) uses seed + k - 1')
+    # robot
+    robot_model: str = shared('robot_model')
+    joint_prefix: str = shared('joint_prefix')
+    # commands
+    chunk_steps: int = param(15, 'control steps per predicted chunk (15 = 1 s at 15 Hz)')
+    chunk_timeout_s: float = param(
+        0.5, 'a partial chunk is predicted after this long (wall clock, s) without commands')
+    max_queued_steps: int = param(
+        150, 'bound on the command steps waiting for prediction; further commands are '
+        'refused with a warning')
+    velocity_units: str = shared('velocity_units')
+    max_episode_steps: int = shared('max_episode_steps')
+    # initial observation
+    initial_observation: str = param(
+        '', 'where episodes start: a DROID-format annotation JSON (frame initial_frame) or '
+        "an MCAP episode (its first images and joint state); '' = initial_images, or a "
+        'neutral grey scene at the DROID reset pose (with a warning)')
+    initial_frame: int = param(0, 'video frame of the DROID annotation to start from')
+    initial_images: Tuple[str, ...] = param(
+        (), 'three image files (exterior_1, exterior_2, wrist) to start from, with '
+        'initial_joints and initial_gripper')
+    initial_joints: Tuple[float, ...] = param(
+        (), 'initial joint positions [7], rad, for initial_images or the neutral scene '
+        '(empty = the DROID reset pose)')
+    initial_gripper: float = param(
+        0.0, 'initial gripper position, 0 open .. 1 closed, for initial_images or the '
+        'neutral scene')
+    instruction: str = param(
+        '', 'language instruction of the first episode (the latest message on '
+        'instruction_topic replaces it from the next reset on)')
+    # outputs
+    image_encoding: str = shared('image_encoding')
+    output_height: int = param(
+        0, "published image height, px (0 = the model's view height; set both or neither)")
+    output_width: int = param(
+        0, "published image width, px (0 = the model's view width; set both or neither)")
+    realtime_pacing: bool = param(
+        False, "publish a chunk's steps 1/15 s apart in wall-clock time (false = as a "
+        'burst as soon as the chunk is predicted)')
+    sim_epoch_s: float = shared('sim_epoch_s')
+    idle_clock_period_s: float = shared('idle_clock_period_s')
+    record_folder: str = shared('record_folder')
+    # topics
+    topic_preset: str = shared('topic_preset')
+    joint_velocity_topic: str = shared('joint_velocity_topic')
+    gripper_topic: str = shared('gripper_topic')
+    action_topic: str = shared('action_topic')
+    action_chunk_topic: str = shared('action_chunk_topic')
+    instruction_topic: str = param(
+        '', 'input std_msgs/String (transient local): the language instruction')
+    exterior_1_image_topic: str = shared('exterior_1_image_topic')
+    exterior_2_image_topic: str = shared('exterior_2_image_topic')
+    wrist_image_topic: str = shared('wrist_image_topic')
+    exterior_1_camera_info_topic: str = shared('exterior_1_camera_info_topic')
+    exterior_2_camera_info_topic: str = shared('exterior_2_camera_info_topic')
+    wrist_camera_info_topic: str = shared('wrist_camera_info_topic')
+    joint_states_topic: str = shared('joint_states_topic')
+    cartesian_pose_topic: str = shared('cartesian_pose_topic')
+    clock_topic: str = shared('clock_topic')
+
+    def _check(self) -> None:
+        if not self.model.strip():
+            _fail('model', self.model, "a config name (e.g. 'default') or a checkpoint folder")
+        if not self.device.strip():
+            _fail('device', self.device, "a torch device such as 'cpu' or 'cuda'")
+        if not self.adapter.strip():
+            _fail('adapter', self.adapter, "an adapter spec such as 'tracking' or 'official:PATH'")
+        for name in ('torch_threads', 'steps', 'initial_frame', 'seed'):
+            if getattr(self, name) < 0:
+                _fail(name, getattr(self, name), 'an integer >= 0')
+        if self.guidance != 0.0 and self.guidance < 1.0:
+            _fail('guidance', self.guidance, "0 (the preset's) or a weight >= 1")
+        self._check_images()
+        self._check_initial_observation()
+
+    def _check_images(self) -> None:
+        sizes = (self.output_height, self.output_width)
+        if (0 in sizes and sizes != (0, 0)) or min(sizes) < 0 or 0 < min(sizes) < 8:
+            _fail('output_height/output_width', sizes,
+                  "both 0 (the model's view size) or both >= 8 px")
+
+    def _check_initial_observation(self) -> None:
+        source = self.initial_observation
+        if source and not source.lower().endswith(('.json', '.mcap')):
+            _fail('initial_observation', source,
+                  "'' or the path of a DROID annotation '.json' or an MCAP episode '.mcap'")
+        if self.initial_images and len(self.initial_images) != len(VIEWS):
+            _fail('initial_images', self.initial_images,
+                  f'{len(VIEWS)} image files ({", ".join(VIEWS)}) or none')
+        if source and self.initial_images:
+            _fail('initial_images', self.initial_images,
+                  f'empty when initial_observation is set ({source!r}): choose one source')
+        if self.initial_joints and (len(self.initial_joints) != 7 or not all(
+                math.isfinite(value) for value in self.initial_joints)):
+            _fail('initial_joints', self.initial_joints, '7 finite joint positions (rad) or none')
+        if not 0.0 <= self.initial_gripper <= 1.0:
+            _fail('initial_gripper', self.initial_gripper, 'in [0, 1] (0 open, 1 closed)')
+
 
 def parameter_names() -> Tuple[str, ...]:
-    """Return every parameter name, in declaration order."""
-    return tuple(item.name for item in fields(WorldModelNodeConfig))
+    """Return every world-model node parameter name, in declaration order."""
+    return WorldModelNodeConfig.parameter_names()
 
 
 def parameter_descriptions() -> Dict[str, str]:
-    """Return parameter name -> description."""
-    return {item.name: item.metadata['description'] for item in fields(WorldModelNodeConfig)}
+    """Return world-model node parameter name -> description."""
+    return WorldModelNodeConfig.parameter_descriptions()
 
 
 def parameter_defaults() -> Dict[str, Any]:
-    """Return parameter name -> default value (tuples as lists)."""
-    return WorldModelNodeConfig().to_parameters()
+    """Return world-model node parameter name -> default value (tuples as lists)."""
+    return WorldModelNodeConfig.parameter_defaults()
 
 
 def parameter_choices(name: str) -> Optional[Tuple[str, ...]]:
-    """Return the allowed values of parameter ``name``, or None when it is free-form."""
-    return CHOICES.get(name)
+    """Return the allowed values of world-model node parameter ``name`` (None: free-form)."""
+    return WorldModelNodeConfig.parameter_choices(name)
 
 
-def _fail(name: str, value: Any, expected: str) -> None:
+def parameters_yaml() -> str:
+    """Return ``config/world_model_node.yaml``: the defaults with their descriptions."""
+    return WorldModelNodeConfig.parameters_yaml()
+
+
+def parameters_markdown() -> str:
+    """Return the parameter table of ``msg_docs/world_model_node.md``."""
+    return WorldModelNodeConfig.parameters_markdown()
+
+
+def fail(name: str, value: Any, expected: str) -> None:
+    """Raise the ValueError of a bad parameter value (quoting the value)."""
     raise ValueError(f'parameter {name} must be {expected}, got {value!r}')
+
+
+_fail = fail
 
 
 def _coerce(name: str, kind: Any, value: Any) -> Any:
@@ -400,37 +572,3 @@ _TYPE_NAMES = MappingProxyType({str: 'string', int: 'integer', float: 'double', 
 def _yaml_value(value: Any) -> str:
     text = yaml.safe_dump(value, default_flow_style=True, width=1000).strip()
     return text[:-len('...')].strip() if text.endswith('...') else text
-
-
-def parameters_yaml(node_name: str = 'world_model_node') -> str:
-    """Return the ROS parameters file of the defaults, each with its description as a comment.
-
-    ``config/world_model_node.yaml`` is this text (a test keeps them equal).
-    """
-    lines = ['# Parameters of the world-model node (defaults). Generated from',
-             '# ctrl_world_ros/ros/node_config.py (WorldModelNodeConfig); the test',
-             '# test/ros/test_world_model_node.py keeps this file and the dataclass equal.',
-             '# Use: --ros-args --params-file config/world_model_node.yaml',
-             f'{node_name}:', '  ros__parameters:']
-    descriptions = parameter_descriptions()
-    for name, value in parameter_defaults().items():
-        for line in textwrap.wrap(descriptions[name], width=84):
-            lines.append(f'    # {line}')
-        lines.append(f'    {name}: {_yaml_value(value)}')
-    return '\n'.join(lines) + '\n'
-
-
-def parameters_markdown() -> str:
-    """Return the Markdown table of every parameter: name, type, default, description.
-
-    ``msg_docs/world_model_node.md`` holds this table verbatim (a test checks it).
-    """
-    rows = ['| Parameter | Type | Default | Description |', '|---|---|---|---|']
-    defaults = parameter_defaults()
-    for item in fields(WorldModelNodeConfig):
-        kind = _TYPE_NAMES.get(item.type) or (
-            'string[]' if typing.get_args(item.type)[0] is str else 'double[]')
-        default = _yaml_value(defaults[item.name]).replace('|', '\\|')
-        description = item.metadata['description'].replace('|', '\\|')
-        rows.append(f'| `{item.name}` | {kind} | `{default}` | {description} |')
-    return '\n'.join(rows) + '\n'

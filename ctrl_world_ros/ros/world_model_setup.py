@@ -3,8 +3,9 @@
 The world model (a registered config with random weights, or a checkpoint folder), the
 imagination engine (sampler, history, adapter, forward kinematics) and the initial
 observation of every episode (a DROID annotation, an MCAP episode, image files, or a
-neutral grey scene). Every failure is a :class:`SetupError` whose message says what was
-asked for and what exists, so the node can print it and exit with a non-zero status.
+neutral grey scene). Every failure is a :class:`SetupError` (defined in ``node_config``,
+importable from here too) whose message says what was asked for and what exists, so the
+node can print it and exit with a non-zero status.
 """
 
 from dataclasses import dataclass, replace
@@ -31,17 +32,13 @@ from ctrl_world_ros.rollout.engine import ImaginationConfig, ImaginationEngine
 from ctrl_world_ros.rollout.history import HistoryConfig
 from ctrl_world_ros.rollout.initial_observation import (
     from_droid_episode, from_episode_bag, from_image_files, InitialObservation)
-from ctrl_world_ros.ros.node_config import TopicNames, WorldModelNodeConfig
+from ctrl_world_ros.ros.node_config import SetupError, TopicNames, WorldModelNodeConfig
 
 NEUTRAL_GREY = 128
 """Pixel value of the neutral initial scene."""
 
 _FULL_HASH_LIMIT = 512 * 1024 * 1024
 _SAMPLE_BYTES = 64 * 1024 * 1024
-
-
-class SetupError(RuntimeError):
-    """The node cannot start: a bad model, device, adapter or initial observation."""
 
 
 @dataclass(frozen=True)

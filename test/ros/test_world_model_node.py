@@ -39,7 +39,7 @@ from ctrl_world_ros.ros import conversions
 from ctrl_world_ros.ros.node_config import (
     camera_info_sibling, parameter_defaults, parameter_names, parameters_markdown,
     parameters_yaml, TOPIC_PRESETS, WorldModelNodeConfig)
-from ctrl_world_ros.ros.world_model_node import WarningThrottle
+from ctrl_world_ros.ros.robot_interface import WarningThrottle
 from ctrl_world_ros.ros.world_model_setup import (
     default_history_indices, load_initial_observation, load_world_model, SetupError)
 

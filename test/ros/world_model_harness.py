@@ -75,13 +75,14 @@ def parameter_arguments(parameters: Dict[str, object]) -> List[str]:
 
 
 class NodeProcess:
-    """The world-model node in its own process; its output goes to a log file."""
+    """A robot node (default: the world-model node) in its own process; output to a log file."""
 
     def __init__(self, env: Dict[str, str], log_path: Path, parameters: Dict[str, object],
-                 params_files: Sequence[Path] = (), remaps: Dict[str, str] = None):
-        """Start the node with these parameter overrides (after ``params_files``)."""
+                 params_files: Sequence[Path] = (), remaps: Dict[str, str] = None,
+                 module: str = NODE_MODULE):
+        """Start the node of ``module`` with these overrides (after ``params_files``)."""
         self.log_path = Path(log_path)
-        command = [sys.executable, '-m', NODE_MODULE, '--ros-args']
+        command = [sys.executable, '-m', module, '--ros-args']
         for path in params_files:
             command += ['--params-file', str(path)]
         command += parameter_arguments(parameters)
@@ -156,13 +157,19 @@ class Received:
 
 
 class WorldModelClient:
-    """An rclpy client of the node: publishes commands, records every output and log line."""
+    """An rclpy client of a robot node: publishes commands, records every output and log line.
+
+    ``node_name`` is the robot node's name (its ``~/reset`` and its /rosout lines).
+    """
 
     def __init__(self, context: Context, name: str = 'world_model_test_client',
                  image_topics: Sequence[str] = IMAGE_TOPICS,
-                 info_topics: Sequence[str] = INFO_TOPICS):
+                 info_topics: Sequence[str] = INFO_TOPICS,
+                 node_name: str = 'world_model_node'):
         """Create the node, its publishers and subscriptions, and spin it in a thread."""
         self.node = Node(name, context=context)
+        self.node_name = node_name
+        self.reset_service = f'/{node_name}/reset'
         self.image_topics = tuple(image_topics)
         self._condition = threading.Condition()
         self.topics: Dict[str, Received] = {}
@@ -196,7 +203,7 @@ class WorldModelClient:
             String, '/droid/instruction',
             QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.TRANSIENT_LOCAL))
-        self.reset_client = self.node.create_client(Trigger, RESET_SERVICE)
+        self.reset_client = self.node.create_client(Trigger, self.reset_service)
         self.last_reset: Optional[Trigger.Response] = None
         self._executor = SingleThreadedExecutor(context=context)
         self._executor.add_node(self.node)
@@ -263,7 +270,7 @@ class WorldModelClient:
 
         def seen() -> bool:
             for message in self.logs.messages[start:]:
-                if message.name == 'world_model_node' and text in message.msg:
+                if message.name == self.node_name and text in message.msg:
                     found.append(message)
                     return True
             return False
@@ -283,7 +290,7 @@ class WorldModelClient:
         ``remapped`` names command topics the node was told to subscribe elsewhere.
         """
         if not self.reset_client.wait_for_service(timeout_sec=timeout):
-            raise AssertionError(f'{RESET_SERVICE} not available within {timeout} s')
+            raise AssertionError(f'{self.reset_service} not available within {timeout} s')
         for publisher in (self.velocity, self.gripper, self.action, self.chunk):
             if publisher.topic_name in remapped:
                 continue

@@ -1,0 +1,821 @@
+"""What the robot nodes share: a DROID robot's ROS interface, driven one chunk at a time.
+
+:class:`RobotNode` is the base of the world-model node and the simulator robot node, so a
+client drives either the same way. It declares the node's parameters from its settings
+dataclass (:class:`ctrl_world_ros.ros.node_config.RobotNodeConfig`), creates the DROID
+interface (command subscriptions, observation publishers, ``/clock``, ``~/reset``), checks
+every command with :class:`ctrl_world_ros.rollout.command_buffer.CommandBuffer` (wrong
+lengths and NaN / Inf refused, out-of-range velocities rescaled as DROID does, each with a
+warning), batches the commands into chunks, turns each chunk into the observations of its
+steps in one worker thread, publishes every step with its sim-time stamp, advances
+``/clock`` and records every episode to MCAP.
+
+A subclass says what a chunk does to the robot: :meth:`RobotNode._prepare` (load what it
+needs), :meth:`RobotNode._begin_episode` (the observation of step 0) and
+:meth:`RobotNode._run_chunk` (the observations of a chunk's steps: a world model imagines
+them, a simulator simulates them); it may add topics and services in
+:meth:`RobotNode._create_extra_interface` and per-step messages in
+:meth:`RobotNode._step_messages`. Everything the worker runs (episode starts and chunks)
+runs in that one thread, one job at a time: a simulator's OpenGL context lives in the
+thread that made it.
+"""
+
+from dataclasses import dataclass, field
+import queue
+import sys
+import threading
+import time
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Type
+
+import cv2
+from geometry_msgs.msg import PoseStamped
+import numpy as np
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+import rclpy
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.publisher import Publisher
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock as ClockMessage
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
+import yaml
+
+from ctrl_world_ros.bag.episode_metadata import EpisodeMetadata
+from ctrl_world_ros.bag.qos import QosProfile
+from ctrl_world_ros.robot.actions import CONTROL_HZ
+from ctrl_world_ros.robot.description import gripper_to_finger, RobotDescription
+from ctrl_world_ros.rollout.command_buffer import (
+    CommandBuffer, CommandBufferConfig, CommandChunk, CommandResult)
+from ctrl_world_ros.ros import conversions
+from ctrl_world_ros.ros.episode_recorder import EpisodeRecorder, RecordedTopic
+from ctrl_world_ros.ros.node_config import RobotNodeConfig, SetupError, VIEWS
+
+POLL_PERIOD_S = 0.02
+"""Wall-clock period of the timer that hands closed chunks to the worker."""
+WARNING_INTERVAL_S = 1.0
+"""Repeats of one kind of warning within this wall-clock interval are counted, not logged."""
+OUTPUT_QUEUE_MIN_DEPTH = 30
+NS_PER_S = 1_000_000_000
+Message = Any
+"""A ROS message instance."""
+
+
+def output_queue_depth(chunk_steps: int) -> int:
+    """Return the depth of every output publisher: two chunks' worth of steps, at least 30."""
+    return max(2 * chunk_steps, OUTPUT_QUEUE_MIN_DEPTH)
+
+
+def step_time_ns(start_ns: int, step: int) -> int:
+    """Return the sim time of control step ``step`` of an episode starting at ``start_ns``."""
+    return int(start_ns) + int(round(step * NS_PER_S / CONTROL_HZ))
+
+
+def output_qos(depth: int) -> QoSProfile:
+    """Return the QoS of the observation outputs: reliable, volatile, keep last ``depth``.
+
+    A reliable publisher serves best-effort (sensor-data) subscribers and reliable ones.
+    """
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def command_qos() -> QoSProfile:
+    """Return the QoS of the command inputs: reliable, volatile, keep all.
+
+    Keep all: the middleware never drops a command the node has not read yet (a reliable
+    publisher of keep-last depth N can still overwrite its own unsent ones).
+    """
+    return QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def latched_qos() -> QoSProfile:
+    """Return the QoS of latched topics: reliable, transient local, keep last 1."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def message_type_name(msg_type: type) -> str:
+    """Return 'pkg/msg/Type' of a ROS message class (e.g. 'std_msgs/msg/String')."""
+    return f'{msg_type.__module__.split(".")[0]}/msg/{msg_type.__name__}'
+
+
+class WarningThrottle:
+    """Logs each kind of warning at most once per interval, counting the repeats.
+
+    Nothing is lost: a repeat within the interval is counted and the count is logged with
+    the next message of that kind, or by :meth:`flush` once the interval has passed.
+    """
+
+    def __init__(self, log: Callable[[str], None], interval_s: float = WARNING_INTERVAL_S,
+                 clock: Callable[[], float] = time.monotonic):
+        """Log through ``log``; measure intervals with ``clock`` (seconds)."""
+        self._log = log
+        self._interval = interval_s
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._kinds: Dict[str, List] = {}  # kind -> [last log time, repeats, last text]
+
+    def warn(self, kind: str, text: str) -> None:
+        """Log ``text`` now, or count it if ``kind`` was logged less than an interval ago."""
+        now = self._clock()
+        with self._lock:
+            entry = self._kinds.get(kind)
+            if entry is not None and now - entry[0] < self._interval:
+                entry[1] += 1
+                entry[2] = text
+                return
+            repeats = entry[1] if entry is not None else 0
+            self._kinds[kind] = [now, 0, text]
+        self._log(text + (f' ({repeats} more like this in the last '
+                          f'{self._interval:g} s)' if repeats else ''))
+
+    def flush(self, force: bool = False) -> None:
+        """Log the counts of repeats whose interval has passed (all of them with ``force``)."""
+        now = self._clock()
+        pending = []
+        with self._lock:
+            for entry in self._kinds.values():
+                if entry[1] and (force or now - entry[0] >= self._interval):
+                    pending.append((entry[1], entry[2]))
+                    entry[0], entry[1] = now, 0
+        for repeats, text in pending:
+            self._log(f'{repeats} more like this in the last {self._interval:g} s, the latest: '
+                      f'{text}')
+
+
+@dataclass(frozen=True)
+class RobotSteps:
+    """The observations of N control steps (the world model's ``ChunkPrediction`` is one).
+
+    Attributes:
+        images: [N, 3, H, W, 3] uint8 RGB, views exterior_1, exterior_2, wrist.
+        joint_position: [N, 7] rad.
+        joint_velocity: [N, 7] rad/s.
+        gripper_position: [N], 0 open .. 1 closed.
+        pose: [N, >= 6] flange xyz (m) + euler xyz (rad) in the base frame (extras ignored).
+        steps: [N] control step of each row since the episode started (step 0 = the start).
+
+    """
+
+    images: np.ndarray
+    joint_position: np.ndarray
+    joint_velocity: np.ndarray
+    gripper_position: np.ndarray
+    pose: np.ndarray
+    steps: np.ndarray
+
+    @property
+    def num_steps(self) -> int:
+        """Return N, the number of control steps."""
+        return int(self.steps.shape[0])
+
+
+@dataclass(frozen=True)
+class RobotSetup:
+    """What the base node needs to know of the robot a subclass prepared.
+
+    Attributes:
+        description: the arm (joint and link names).
+        image_size: (height, width) of the published images, px.
+        initial_gripper: gripper command used until the first gripper command of an episode.
+
+    """
+
+    description: RobotDescription
+    image_size: Tuple[int, int]
+    initial_gripper: float = 0.0
+
+
+@dataclass(frozen=True)
+class EpisodeStart:
+    """A new episode, as a subclass began it.
+
+    Attributes:
+        first: the observation of step 0 (one row, step 0).
+        metadata: the episode metadata of its recording (the base adds the episode index,
+            the node name and the sim start time to ``extra``).
+        summary: text inserted after 'episode N' in the reset response (e.g. the task).
+        extra: what :meth:`RobotNode._step_messages` gets for step 0.
+
+    """
+
+    first: Any
+    metadata: EpisodeMetadata
+    summary: str = ''
+    extra: Any = None
+
+
+@dataclass
+class _WorkItem:
+    """A function for the worker thread, and its outcome."""
+
+    function: Callable[[], Any]
+    done: threading.Event = field(default_factory=threading.Event)
+    result: Any = None
+    error: Optional[BaseException] = None
+
+
+def declare_config(node: Node, config_class: Type[RobotNodeConfig]) -> RobotNodeConfig:
+    """Declare one ROS parameter per field of ``config_class``; return the settings.
+
+    Every parameter gets its field's description; those of ``config_class.DYNAMIC`` may
+    change while the node runs, all others are read-only. Unknown parameter overrides are
+    logged as a warning.
+
+    Raises:
+        SetupError: a parameter value is invalid (the message quotes it).
+
+    """
+    descriptions = config_class.parameter_descriptions()
+    values = {}
+    for name, default in config_class.parameter_defaults().items():
+        choices = config_class.parameter_choices(name)
+        descriptor = ParameterDescriptor(
+            description=descriptions[name], read_only=name not in config_class.DYNAMIC,
+            dynamic_typing=True,
+            additional_constraints=f'one of {list(choices)}' if choices else '')
+        values[name] = node.declare_parameter(name, default, descriptor).value
+    # rclpy has no public accessor for the overrides given to the node; a typo in a
+    # parameter name would otherwise be ignored without a word.
+    overrides = getattr(node, '_parameter_overrides', {}) or {}
+    unknown = sorted(set(overrides) - set(values) - {'use_sim_time'})
+    if unknown:
+        node.get_logger().warning(f'ignoring unknown parameters {unknown} (see '
+                                  f'msg_docs/{config_class.NODE_NAME}.md for the known ones)')
+    try:
+        return config_class.from_parameters(values)
+    except ValueError as error:
+        raise SetupError(str(error)) from None
+
+
+class RobotNode(Node):
+    """Base of the robot nodes: the DROID interface around chunks of commands.
+
+    See the module docstring. Subclasses implement :meth:`_prepare`,
+    :meth:`_begin_episode` and :meth:`_run_chunk`.
+    """
+
+    CHUNK_VERB = 'run'
+    """How a chunk's duration is logged: 'chunk of N steps (reason) <verb> in T s'."""
+
+    def __init__(self, node_name: str, config_class: Type[RobotNodeConfig], **node_options):
+        """Declare the parameters, prepare the robot, open the first episode.
+
+        Raises:
+            SetupError: a parameter value is invalid, or what the robot needs cannot be
+                loaded (the message says which and why).
+
+        """
+        super().__init__(node_name, **node_options)
+        self._worker: Optional[threading.Thread] = None
+        self._recorder: Optional[EpisodeRecorder] = None
+        self._stop = threading.Event()
+        self._jobs: 'queue.Queue[Optional[_WorkItem]]' = queue.Queue()
+        try:
+            self._setup(config_class)
+        except BaseException:
+            self._stop_worker()
+            if self._recorder is not None:
+                self._recorder.close_episode()
+            super().destroy_node()
+            raise
+
+    # hooks of the subclasses
+
+    def _prepare(self, config: RobotNodeConfig) -> RobotSetup:
+        """Load what the robot needs (called once, before the interface is created)."""
+        raise NotImplementedError
+
+    def _create_extra_interface(self) -> None:
+        """Create the subclass's own topics and services (recorded ones with _add_output)."""
+
+    def _begin_episode(self, episode: int) -> EpisodeStart:
+        """Start episode ``episode`` (1, 2, ...) of the robot; return its step 0 (worker)."""
+        raise NotImplementedError
+
+    def _episode_started(self) -> None:
+        """Act once an episode's step 0 is published (worker thread)."""
+
+    def _run_chunk(self, chunk: CommandChunk) -> Tuple[Any, Optional[Sequence[Any]]]:
+        """Return the observations of a chunk's steps and one extra per step, or None (worker).
+
+        The observations have the attributes of :class:`RobotSteps` (steps numbered on
+        from the last step published).
+        """
+        raise NotImplementedError
+
+    def _step_messages(self, extra: Any, time_ns: int) -> List[Tuple[Publisher, Message]]:
+        """Return the subclass's messages of one step (published before its /clock)."""
+        return []
+
+    def _camera_info(self, view: int, time_ns: int, frame_id: str) -> CameraInfo:
+        """Return the camera info of view ``view`` (default: the stand-in pinhole)."""
+        height, width = self._output_size
+        return conversions.camera_info_message(height, width, time_ns, frame_id)
+
+    def _episode_outcome(self) -> Optional[str]:
+        """Return the outcome of the open episode for its file ('success' / 'failure'; None)."""
+        return None
+
+    def _worker_stopped(self) -> None:
+        """Release what lives in the worker thread (called in it, as its last act)."""
+
+    # set-up
+
+    def _setup(self, config_class: Type[RobotNodeConfig]) -> None:
+        config = declare_config(self, config_class)
+        self._config = config
+        self._throttle = WarningThrottle(lambda text: self._log('warning', text))
+        setup = self._prepare(config)
+        self._description = setup.description
+        self._output_size = tuple(setup.image_size)
+
+        self._lock = threading.Lock()
+        self._idle = threading.Condition(self._lock)
+        self._clock_lock = threading.Lock()
+        self._buffer = CommandBuffer(CommandBufferConfig(
+            chunk_steps=config.chunk_steps, timeout_s=config.chunk_timeout_s,
+            max_queued_steps=config.max_queued_steps, velocity_units=config.velocity_units,
+            initial_gripper=setup.initial_gripper))
+        self._busy = False
+        self._resetting = False
+        self._refused_in_reset = 0
+        self._episode = 0
+        self._episode_summary = ''
+        self._episode_start_ns = 0
+        self._planned_steps = 0
+        self._episode_full = False
+        self._sim_time_ns: Optional[int] = None
+        self._last_finger = 0.0
+
+        self._create_interface()
+        if config.DYNAMIC:
+            self.add_on_set_parameters_callback(self._check_dynamic_parameters)
+        self._worker = threading.Thread(target=self._work, name=f'{self.get_name()}_worker',
+                                        daemon=False)
+        self._worker.start()
+        with self._lock:
+            self._busy = True
+        self._call_in_worker(self._start_episode)
+
+    def _create_interface(self) -> None:
+        config = self._config
+        topics = config.topics()
+        self._topics = topics
+        depth = output_queue_depth(config.chunk_steps)
+        outputs = output_qos(depth)
+        self._image_pubs = [self.create_publisher(Image, name, outputs)
+                            for name in topics.images]
+        self._info_pubs = [self.create_publisher(CameraInfo, name, outputs)
+                           for name in topics.camera_infos]
+        self._joint_pub = self.create_publisher(JointState, topics.joint_states, outputs)
+        self._pose_pub = self.create_publisher(PoseStamped, topics.cartesian_pose, outputs)
+        self._clock_pub = self.create_publisher(ClockMessage, topics.clock, outputs)
+        self._extra_outputs: List[RecordedTopic] = []
+
+        self._command_group = MutuallyExclusiveCallbackGroup()
+        self._subscriptions_by_topic: Dict[str, Tuple[Any, str]] = {}
+        self._inputs: Dict[str, str] = {}  # configured name -> resolved (remapped) name
+        # The gripper subscription comes first: when a gripper command and a velocity are
+        # both waiting, the executor takes them in this order.
+        commands = command_qos()
+        self._subscribe_input(Float64MultiArray, topics.gripper, self._on_gripper, commands)
+        self._subscribe_input(Float64MultiArray, topics.joint_velocity, self._on_velocity,
+                              commands)
+        self._subscribe_input(Float64MultiArray, topics.action, self._on_action, commands)
+        self._subscribe_input(JointTrajectory, topics.action_chunk, self._on_chunk, commands)
+        self._create_extra_interface()
+        self._reset_service = self.create_service(
+            Trigger, '~/reset', self._on_reset, callback_group=MutuallyExclusiveCallbackGroup())
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(POLL_PERIOD_S, self._poll, callback_group=self._command_group,
+                          clock=steady)
+        if config.idle_clock_period_s > 0:
+            self.create_timer(config.idle_clock_period_s, self._repeat_clock,
+                              callback_group=MutuallyExclusiveCallbackGroup(), clock=steady)
+        if config.record_folder:
+            name = self.get_name()
+            self._recorder = EpisodeRecorder(
+                config.record_folder, self._recorded_topics(depth),
+                attachments={f'{config.NODE_NAME}.yaml': yaml.safe_dump(
+                    {config.NODE_NAME: {'ros__parameters': config.to_parameters()}},
+                    sort_keys=False).encode()}, labeller=name)
+
+    def _subscribe_input(self, msg_type: type, name: str, callback: Callable[[Message], None],
+                         qos: QoSProfile) -> None:
+        """Subscribe an input (recorded as received) in the command callback group."""
+        subscription = self.create_subscription(msg_type, name, callback, qos,
+                                                callback_group=self._command_group)
+        recorded = ('transient_local' if qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                    else 'reliable')
+        self._subscriptions_by_topic[subscription.topic_name] = (subscription, recorded)
+        self._inputs[name] = subscription.topic_name
+
+    def _add_output(self, msg_type: type, name: str, qos: QoSProfile) -> Publisher:
+        """Create a publisher whose messages are recorded (call in _create_extra_interface)."""
+        publisher = self.create_publisher(msg_type, name, qos)
+        recorded = ('transient_local' if qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                    else QosProfile(depth=qos.depth, reliability='reliable'))
+        self._extra_outputs.append(RecordedTopic(publisher.topic_name,
+                                                 message_type_name(msg_type), recorded))
+        return publisher
+
+    def _recorded_topics(self, output_qos_depth: int) -> Tuple[RecordedTopic, ...]:
+        offered = QosProfile(depth=output_qos_depth, reliability='reliable')
+        outputs = [(pub.topic_name, 'sensor_msgs/msg/Image') for pub in self._image_pubs]
+        outputs += [(pub.topic_name, 'sensor_msgs/msg/CameraInfo') for pub in self._info_pubs]
+        outputs += [(self._joint_pub.topic_name, 'sensor_msgs/msg/JointState'),
+                    (self._pose_pub.topic_name, 'geometry_msgs/msg/PoseStamped'),
+                    (self._clock_pub.topic_name, 'rosgraph_msgs/msg/Clock')]
+        recorded = [RecordedTopic(name, msg_type, offered) for name, msg_type in outputs]
+        recorded += self._extra_outputs
+        for name, (subscription, qos) in self._subscriptions_by_topic.items():
+            recorded.append(RecordedTopic(name, message_type_name(subscription.msg_type), qos))
+        return tuple(recorded)
+
+    def _check_dynamic_parameters(self, parameters) -> SetParametersResult:
+        """Refuse a new value of a dynamic parameter that the settings would refuse."""
+        changes = {p.name: p.value for p in parameters if p.name in self._config.DYNAMIC}
+        try:
+            if changes:
+                self._live_config().with_parameters(changes)
+        except ValueError as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    def _live_config(self) -> RobotNodeConfig:
+        """Return the settings with the dynamic parameters' current values."""
+        return self._config.with_parameters(
+            {name: self.get_parameter(name).value for name in self._config.DYNAMIC})
+
+    # episodes
+
+    def _close_episode_file(self) -> None:
+        if self._recorder is None:
+            return
+        outcome = self._episode_outcome()
+        summary = self._recorder.close_episode(outcome)
+        if summary is not None:
+            self._log('info', f'episode {self._episode} closed: {summary.path} '
+                      f'({summary.message_count} messages'
+                      + (f', outcome {outcome}' if outcome else '') + ')')
+
+    def _start_episode(self) -> None:
+        """Close the open episode and start the next one (in the worker thread)."""
+        self._close_episode_file()
+        self._episode += 1
+        start = self._begin_episode(self._episode)
+        if self._sim_time_ns is None:
+            start_ns = int(round(self._config.sim_epoch_s * NS_PER_S))
+        else:
+            start_ns = step_time_ns(self._sim_time_ns, 1)
+        self._episode_start_ns = start_ns
+        self._episode_summary = start.summary
+        self._planned_steps = 0
+        self._episode_full = False
+        first = start.first
+        self._last_finger = float(gripper_to_finger(float(first.gripper_position[0])))
+        if self._recorder is not None:
+            extra = {'episode_index': str(self._episode),
+                     'node': self.get_fully_qualified_name(), **start.metadata.extra,
+                     'sim_start_ns': str(start_ns)}
+            path = self._recorder.start_episode(self._episode,
+                                                start.metadata.with_changes(extra=extra))
+            self.get_logger().info(f'episode {self._episode} recording to {path}')
+        self._publish_step(first.images[0], first.joint_position[0], first.joint_velocity[0],
+                           self._last_finger, 0.0, first.pose[0], start_ns, start.extra)
+        if self._recorder is not None:
+            self._recorder.end_chunk()
+        self._episode_started()
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response):
+        with self._lock:
+            if self._resetting:
+                response.success = False
+                response.message = 'a reset is already in progress'
+                return response
+            self._resetting = True
+            self._refused_in_reset = 0
+            discarded = self._buffer.clear()
+            while self._busy:  # the chunk in flight finishes in the old episode
+                self._idle.wait()
+            self._busy = True
+        if discarded:
+            self.get_logger().warning(f'reset: discarded {discarded} buffered command steps '
+                                      f'of episode {self._episode}')
+        try:
+            self._call_in_worker(self._start_episode)
+            response.success = True
+            path = self._recorder.path if self._recorder is not None else None
+            response.message = (f'episode {self._episode}{self._episode_summary} started at '
+                                f'sim time {self._episode_start_ns / NS_PER_S:.6f} s'
+                                + (f'; recording to {path}' if path else '')
+                                + f'; discarded {discarded} buffered command steps')
+        except Exception as error:  # a failed reset must leave the node serving
+            self.get_logger().error(f'reset failed: {error}')
+            response.success = False
+            response.message = f'reset failed: {error}'
+        finally:
+            with self._lock:
+                self._resetting = False
+                refused = self._refused_in_reset
+        response.message += f'; refused {refused} commands that arrived during the reset'
+        self.get_logger().info(response.message)
+        return response
+
+    # commands
+
+    def _record_received(self, topic: str, message: Message) -> None:
+        if self._recorder is None or self._sim_time_ns is None:
+            return
+        try:
+            self._recorder.record(topic, message, self._sim_time_ns)
+        except Exception as error:  # a recording failure must not take the node down
+            self._throttle.warn(f'record {topic}', f'cannot record a message on {topic}: '
+                                f'{type(error).__name__}: {error}')
+
+    def _command(self, name: str, message: Message, add: Callable[..., CommandResult],
+                 *args) -> None:
+        topic = self._inputs[name]
+        self._record_received(topic, message)
+        with self._lock:
+            if self._resetting:
+                refusal = 'an episode reset is in progress'
+                self._refused_in_reset += 1
+            elif self._episode_full:
+                refusal = (f'episode {self._episode} reached max_episode_steps='
+                           f'{self._config.max_episode_steps}; call ~/reset')
+            else:
+                refusal = None
+                result = add(*args)
+        if refusal:
+            self._throttle.warn(f'refused {topic} {refusal}',
+                                f'command on {topic} refused: {refusal}')
+            return
+        for warning in result.warnings:
+            self._throttle.warn(f'{topic} ' + ''.join(c for c in warning if not c.isdigit()),
+                                f'{topic}: {warning}')
+
+    def _on_velocity(self, message: Float64MultiArray) -> None:
+        self._command(self._topics.joint_velocity, message, self._buffer.add_velocity,
+                      conversions.float_array(message))
+
+    def _on_gripper(self, message: Float64MultiArray) -> None:
+        self._command(self._topics.gripper, message, self._buffer.add_gripper,
+                      conversions.float_array(message))
+
+    def _on_action(self, message: Float64MultiArray) -> None:
+        self._command(self._topics.action, message, self._buffer.add_action,
+                      conversions.float_array(message))
+
+    def _on_chunk(self, message: JointTrajectory) -> None:
+        name = self._topics.action_chunk
+        try:
+            velocities, gripper = conversions.trajectory_chunk(
+                message, self._description.joint_names, self._description.gripper_joint_name)
+        except ValueError as error:
+            topic = self._inputs[name]
+            self._record_received(topic, message)
+            self._throttle.warn(f'{topic} bad trajectory', f'{topic}: chunk refused: {error}')
+            return
+        self._command(name, message, self._buffer.add_chunk, velocities, gripper)
+
+    # the worker
+
+    def _poll(self) -> None:
+        """Hand the next closed chunk to the worker when it is idle (wall-clock timer)."""
+        self._throttle.flush()
+        with self._lock:
+            if self._busy or self._resetting or self._stop.is_set():
+                return
+            chunk = self._buffer.pop_chunk()
+            if chunk is None:
+                return
+            chunk = self._limit_to_episode(chunk)
+            if chunk is None:
+                return
+            self._busy = True
+            episode = self._episode
+        self._jobs.put(_WorkItem(lambda: self._run_and_publish(chunk, episode)))
+
+    def _limit_to_episode(self, chunk: CommandChunk) -> Optional[CommandChunk]:
+        """Cut ``chunk`` to the steps left before max_episode_steps (lock held)."""
+        limit = self._config.max_episode_steps
+        if not limit:
+            self._planned_steps += chunk.num_steps
+            return chunk
+        left = limit - self._planned_steps
+        if chunk.num_steps > left:
+            dropped = chunk.num_steps - max(left, 0) + self._buffer.clear()
+            self.get_logger().warning(
+                f'episode {self._episode} reached max_episode_steps={limit}: {dropped} '
+                'command steps dropped; further commands are refused until ~/reset')
+            self._episode_full = True
+            if left <= 0:
+                return None
+            chunk = CommandChunk(chunk.velocities[:left], chunk.gripper[:left], chunk.reason)
+        self._planned_steps += chunk.num_steps
+        if self._planned_steps >= limit and not self._episode_full:
+            self._episode_full = True
+            self.get_logger().warning(
+                f'episode {self._episode} reached max_episode_steps={limit}: further commands '
+                'are refused until ~/reset')
+        return chunk
+
+    def _call_in_worker(self, function: Callable[[], Any]) -> Any:
+        """Run ``function`` in the worker thread and return its result (busy already set)."""
+        worker = self._worker
+        if self._stop.is_set() or worker is None or not worker.is_alive():
+            with self._lock:
+                self._busy = False
+                self._idle.notify_all()
+            raise RuntimeError('the node is shutting down')
+        item = _WorkItem(function)
+        self._jobs.put(item)
+        while not item.done.wait(timeout=0.1):
+            if not worker.is_alive():
+                raise RuntimeError('the node is shutting down')
+        if item.error is not None:
+            raise item.error
+        return item.result
+
+    def _work(self) -> None:
+        """Run the queued jobs one at a time until the node stops (the worker thread)."""
+        try:
+            while True:
+                item = self._jobs.get()
+                if item is None:
+                    return
+                try:
+                    item.result = item.function()
+                except Exception as error:  # handed to whoever waits for the item
+                    item.error = error
+                finally:
+                    with self._lock:
+                        self._busy = False
+                        self._idle.notify_all()
+                    item.done.set()
+        finally:
+            try:
+                self._worker_stopped()
+            except Exception as error:
+                self._log('warning', f'releasing the worker: {type(error).__name__}: {error}')
+
+    def _run_and_publish(self, chunk: CommandChunk, episode: int) -> None:
+        try:
+            started = time.monotonic()
+            steps, extras = self._run_chunk(chunk)
+            elapsed = max(time.monotonic() - started, 1e-9)
+            if self._stop.is_set() or not self.context.ok():
+                self._log('warning', f'shutting down: the chunk of {chunk.num_steps} steps '
+                          f'{self.CHUNK_VERB} last is not published')
+                return
+            self.get_logger().info(
+                f'episode {episode}: chunk of {chunk.num_steps} steps ({chunk.reason}) '
+                f'{self.CHUNK_VERB} in {elapsed:.2f} s '
+                f'({chunk.num_steps / CONTROL_HZ / elapsed:.2f}x real time)')
+            self._publish_chunk(steps, extras)
+        except Exception as error:  # never let one chunk take the node down
+            self._log('error', f'chunk of {chunk.num_steps} steps failed and was not '
+                      f'published: {type(error).__name__}: {error}')
+
+    # publication
+
+    def _publish_chunk(self, steps: Any, extras: Optional[Sequence[Any]]) -> None:
+        fingers = np.asarray(gripper_to_finger(np.asarray(steps.gripper_position)), np.float64)
+        finger_rates = np.diff(np.concatenate([[self._last_finger], fingers])) * CONTROL_HZ
+        self._last_finger = float(fingers[-1])
+        wall_start = time.monotonic()
+        for index in range(steps.num_steps):
+            if self._stop.is_set() or not self.context.ok():
+                return
+            if self._config.realtime_pacing and index:
+                delay = wall_start + index / CONTROL_HZ - time.monotonic()
+                if delay > 0 and self._stop.wait(delay):
+                    return
+            self._publish_step(
+                steps.images[index], steps.joint_position[index], steps.joint_velocity[index],
+                fingers[index], finger_rates[index], steps.pose[index],
+                step_time_ns(self._episode_start_ns, int(steps.steps[index])),
+                extras[index] if extras is not None else None)
+        if self._recorder is not None:
+            self._recorder.end_chunk()
+
+    def _publish_step(self, views: np.ndarray, joints: np.ndarray, joint_rates: np.ndarray,
+                      finger: float, finger_rate: float, pose: np.ndarray, time_ns: int,
+                      extra: Any = None) -> None:
+        """Publish (and record) one control step's observation, then advance /clock."""
+        config = self._config
+        messages = []
+        for index, (view_name, view, publisher, info_publisher) in enumerate(zip(
+                VIEWS, views, self._image_pubs, self._info_pubs)):
+            frame = f'{view_name}_camera_optical_frame'
+            image = conversions.image_message(self._resize(view), config.image_encoding,
+                                              time_ns, frame)
+            messages.append((publisher, image))
+            messages.append((info_publisher, self._camera_info(index, time_ns, frame)))
+        names = list(self._description.joint_names) + [self._description.gripper_joint_name]
+        messages.append((self._joint_pub, conversions.joint_state_message(
+            names, list(joints) + [finger], list(joint_rates) + [finger_rate], time_ns)))
+        messages.append((self._pose_pub, conversions.pose_message(
+            pose, time_ns, self._description.base_link)))
+        messages += self._step_messages(extra, time_ns)
+        messages.append((self._clock_pub, conversions.clock_message(time_ns)))
+        with self._clock_lock:
+            for publisher, message in messages:
+                publisher.publish(message)
+                if self._recorder is not None:
+                    self._recorder.record(publisher.topic_name, message, time_ns)
+            self._sim_time_ns = time_ns
+
+    def _resize(self, view: np.ndarray) -> np.ndarray:
+        height, width = self._output_size
+        if view.shape[:2] == (height, width):
+            return view
+        shrink = height * width < view.shape[0] * view.shape[1]
+        return cv2.resize(view, (width, height),
+                          interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+    def _repeat_clock(self) -> None:
+        """Repeat the current sim time on /clock (not recorded; time never goes back)."""
+        with self._clock_lock:
+            if self._sim_time_ns is not None and not self._stop.is_set():
+                self._clock_pub.publish(conversions.clock_message(self._sim_time_ns))
+
+    # shutdown
+
+    def _stop_worker(self) -> None:
+        self._stop.set()
+        if self._worker is not None and self._worker.is_alive():
+            self._jobs.put(None)
+            self._worker.join()
+
+    def _log(self, level: str, text: str) -> None:
+        """Log through rclpy, or to stderr once the context is shut down (no /rosout)."""
+        if self.context.ok():
+            # One call per level: rclpy keys its loggers by call site, and a call site that
+            # logs at two severities raises ValueError.
+            logger = self.get_logger()
+            if level == 'info':
+                logger.info(text)
+            elif level == 'warning':
+                logger.warning(text)
+            else:
+                logger.error(text)
+        else:
+            print(f'[{level.upper()}] [{self.get_name()}]: {text}', file=sys.stderr,
+                  flush=True)
+
+    def destroy_node(self) -> None:
+        """Stop the worker (after its job), close the episode file, destroy the node."""
+        self._stop_worker()
+        if getattr(self, '_throttle', None) is not None:
+            self._throttle.flush(force=True)
+        if self._recorder is not None:
+            self._close_episode_file()
+            self._recorder = None
+        super().destroy_node()
+
+
+def run_node(node_class: Callable[[], Node], node_name: str,
+             args: Optional[Sequence[str]] = None) -> int:
+    """Run a robot node until SIGINT / SIGTERM; return 0, or 1 when it cannot start."""
+    rclpy.init(args=args)
+    try:
+        node = node_class()
+    except SetupError as error:
+        rclpy.logging.get_logger(node_name).fatal(f'cannot start: {error}')
+        rclpy.try_shutdown()
+        return 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        rclpy.try_shutdown()
+        return 0
+    except Exception as error:  # anything else at start-up: say what, exit non-zero
+        rclpy.logging.get_logger(node_name).fatal(
+            f'cannot start: {type(error).__name__}: {error}')
+        rclpy.try_shutdown()
+        return 1
+    executor = MultiThreadedExecutor(num_threads=3)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except RuntimeError:
+        # rclpy raises RCLError (a RuntimeError) instead of ExternalShutdownException when
+        # a signal shuts the context down while the executor builds its wait set.
+        if node.context.ok():
+            raise
+    finally:
+        node.destroy_node()
+        executor.shutdown()
+        rclpy.try_shutdown()
+    return 0
