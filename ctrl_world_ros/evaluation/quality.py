@@ -144,12 +144,12 @@ def imagine(model: CtrlWorldModel, clips: Sequence[Clip], chunks: int, history: 
 
 
 def copy_last(clips: Sequence[Clip], frames: int) -> np.ndarray:
-    """The no-motion baseline: each clip's observed frame repeated [N, T, V, H, W, 3]."""
+    """Return the no-motion baseline: each observed frame repeated [N, T, V, H, W, 3]."""
     return np.stack([np.repeat(clip.images[:1], frames, axis=0) for clip in clips])
 
 
 def vae_reconstruction(model: CtrlWorldModel, clips: Sequence[Clip], frames: int) -> np.ndarray:
-    """Recorded frames 1..T through the model's autoencoder [N, T, V, H, W, 3]."""
+    """Return recorded frames 1..T passed through the autoencoder [N, T, V, H, W, 3]."""
     out = []
     for clip in clips:
         recorded = clip.images[1:frames + 1, :model.config.num_views]

@@ -55,7 +55,7 @@ def _default() -> Recipe:
 
 
 def _ablation(name: str, model_config: str, **train_changes) -> Callable[[], Recipe]:
-    """An ablation of ``default``: same data and budget, the default run's VAE (--vae-from)."""
+    """Return an ablation of ``default``: same data and budget, its VAE (--vae-from)."""
     def build() -> Recipe:
         return Recipe(name=name, model_config=model_config,
                       dataset=DatasetConfig(episodes=1200, seed=0), vae=None,

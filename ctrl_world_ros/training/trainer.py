@@ -150,7 +150,7 @@ class LossModule(torch.nn.Module):
 
 
 def _trainable(model: CtrlWorldModel) -> List[torch.nn.Parameter]:
-    """The parameters the diffusion training updates: everything but the VAE."""
+    """Return the parameters the diffusion training updates: everything but the VAE."""
     vae = {id(p) for p in model.vae.parameters()}
     text = getattr(model, 'text_encoder', None)
     frozen = vae | ({id(p) for p in text.parameters()} if text is not None else set())

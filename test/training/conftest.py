@@ -19,7 +19,7 @@ def _one_thread():
 
 @pytest.fixture(scope='session')
 def tiny_frames(sim_dataset, tmp_path_factory):
-    """The frame cache of ``sim_dataset`` at the tiny model's view size."""
+    """Return the frame cache of ``sim_dataset`` at the tiny model's view size."""
     config = get_config('tiny')
     return build_frame_cache(find_episodes([sim_dataset]), tmp_path_factory.mktemp('frames'),
                              config.view_height, config.view_width, progress=False)
