@@ -4,9 +4,9 @@
 # Use: --ros-args --params-file config/world_model_node.yaml
 world_model_node:
   ros__parameters:
-    # world model: a config name ('default', 'tiny', 'svd': RANDOM untrained weights,
-    # logged as an error on every reset) or a checkpoint folder (config.json +
-    # model.safetensors)
+    # world model: 'default' (the trained model shipped in the package), another config
+    # name or 'random:NAME' (RANDOM untrained weights, logged as an error on every reset),
+    # or a checkpoint folder (config.json + model.safetensors)
     model: default
     # torch device of the model: 'cpu', 'cuda', 'cuda:1', ...
     device: cpu
@@ -48,9 +48,10 @@ world_model_node:
     # control steps after which the episode stops accepting commands until ~/reset (0 = no
     # limit)
     max_episode_steps: 0
-    # where episodes start: a DROID-format annotation JSON (frame initial_frame) or an
-    # MCAP episode (its first images and joint state); '' = initial_images, or a neutral
-    # grey scene at the DROID reset pose (with a warning)
+    # where episodes start: a DROID-format annotation JSON (frame initial_frame), an MCAP
+    # episode (its first images and joint state), 'neutral' (a grey scene at
+    # initial_joints, with a warning) or '' (initial_images if set, else the shipped
+    # simulator start frame)
     initial_observation: ''
     # video frame of the DROID annotation to start from
     initial_frame: 0

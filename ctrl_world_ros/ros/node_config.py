@@ -364,9 +364,9 @@ class WorldModelNodeConfig(RobotNodeConfig):
     # model and sampling
     model: str = param(
         'default',
-        "world model: a config name ('default', 'tiny', 'svd': RANDOM untrained weights, "
-        'logged as an error on every reset) or a checkpoint folder (config.json + '
-        'model.safetensors)')
+        "world model: 'default' (the trained model shipped in the package), another "
+        "config name or 'random:NAME' (RANDOM untrained weights, logged as an error on "
+        'every reset), or a checkpoint folder (config.json + model.safetensors)')
     device: str = param('cpu', "torch device of the model: 'cpu', 'cuda', 'cuda:1', ...")
     torch_threads: int = param(0, 'torch CPU threads (0 = torch default)')
     sampler_preset: str = param(
@@ -401,9 +401,10 @@ class WorldModelNodeConfig(RobotNodeConfig):
     max_episode_steps: int = shared('max_episode_steps')
     # initial observation
     initial_observation: str = param(
-        '', 'where episodes start: a DROID-format annotation JSON (frame initial_frame) or '
-        "an MCAP episode (its first images and joint state); '' = initial_images, or a "
-        'neutral grey scene at the DROID reset pose (with a warning)')
+        '', 'where episodes start: a DROID-format annotation JSON (frame initial_frame), '
+        "an MCAP episode (its first images and joint state), 'neutral' (a grey scene at "
+        "initial_joints, with a warning) or '' (initial_images if set, else the shipped "
+        'simulator start frame)')
     initial_frame: int = param(0, 'video frame of the DROID annotation to start from')
     initial_images: Tuple[str, ...] = param(
         (), 'three image files (exterior_1, exterior_2, wrist) to start from, with '
@@ -470,9 +471,10 @@ class WorldModelNodeConfig(RobotNodeConfig):
 
     def _check_initial_observation(self) -> None:
         source = self.initial_observation
-        if source and not source.lower().endswith(('.json', '.mcap')):
+        if source and source != 'neutral' and not source.lower().endswith(('.json', '.mcap')):
             _fail('initial_observation', source,
-                  "'' or the path of a DROID annotation '.json' or an MCAP episode '.mcap'")
+                  "'', 'neutral' or the path of a DROID annotation '.json' or an MCAP "
+                  "episode '.mcap'")
         if self.initial_images and len(self.initial_images) != len(VIEWS):
             _fail('initial_images', self.initial_images,
                   f'{len(VIEWS)} image files ({", ".join(VIEWS)}) or none')

@@ -23,6 +23,7 @@ from ctrl_world_ros.bag.topics import IMAGE_TOPICS, JOINT_STATES
 from ctrl_world_ros.model.checkpoint import CONFIG_FILE, load_checkpoint, WEIGHTS_FILE
 from ctrl_world_ros.model.config import config_names
 from ctrl_world_ros.model.sampler import get_sampler_preset, with_overrides
+from ctrl_world_ros.model.shipped import shipped_checkpoint, SIM_START
 from ctrl_world_ros.model.world_model import CtrlWorldModel
 from ctrl_world_ros.robot.adapters import load_adapter
 from ctrl_world_ros.robot.description import (
@@ -34,6 +35,10 @@ from ctrl_world_ros.rollout.initial_observation import (
     from_droid_episode, from_episode_bag, from_image_files, InitialObservation)
 from ctrl_world_ros.ros.node_config import SetupError, TopicNames, WorldModelNodeConfig
 
+RANDOM_PREFIX = 'random:'
+"""Model spec prefix that asks for random weights even where a trained model ships."""
+NEUTRAL = 'neutral'
+"""``initial_observation`` value of the neutral grey scene."""
 NEUTRAL_GREY = 128
 """Pixel value of the neutral initial scene."""
 
@@ -89,13 +94,24 @@ def weights_hash(path: Path) -> str:
 
 
 def load_world_model(spec: str, device: str = 'cpu', seed: int = 0) -> LoadedModel:
-    """Load ``spec``: a checkpoint folder, or a config name built with random weights.
+    """Load ``spec``: a checkpoint folder, a config name, or ``random:NAME``.
 
-    A folder holding ``config.json`` wins over a config name of the same name. Random
-    weights are drawn from ``seed`` without touching the global torch generator.
+    A folder holding ``config.json`` wins over a config name of the same name. A config
+    name with a model shipped in the package (``default``) loads that trained model; other
+    names and ``random:NAME`` build random weights, drawn from ``seed`` without touching
+    the global torch generator.
     """
     target = resolve_device(device)
+    if spec.startswith(RANDOM_PREFIX):
+        spec = spec[len(RANDOM_PREFIX):]
+        if spec not in config_names():
+            raise SetupError(f'unknown model config {spec!r} after {RANDOM_PREFIX!r} '
+                             f'(known: {", ".join(config_names())})')
+        return _random_model(spec, target, seed)
     folder = Path(spec).expanduser()
+    shipped = shipped_checkpoint(spec) if not (folder / CONFIG_FILE).is_file() else None
+    if shipped is not None:
+        folder = shipped
     if (folder / CONFIG_FILE).is_file():
         try:
             model = load_checkpoint(folder, device=target)
@@ -105,10 +121,7 @@ def load_world_model(spec: str, device: str = 'cpu', seed: int = 0) -> LoadedMod
         return LoadedModel(model, model.config.name, str(folder.resolve()), False,
                            weights_hash(folder / WEIGHTS_FILE))
     if spec in config_names():
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(int(seed))
-            model = CtrlWorldModel.from_config(spec)
-        return LoadedModel(model.to(target).eval(), spec, spec, True, '')
+        return _random_model(spec, target, seed)
     if folder.is_dir():
         raise SetupError(f'model {spec!r} is a folder but not a checkpoint: it has no '
                          f'{CONFIG_FILE} (expected {CONFIG_FILE} + {WEIGHTS_FILE})')
@@ -117,6 +130,13 @@ def load_world_model(spec: str, device: str = 'cpu', seed: int = 0) -> LoadedMod
     raise SetupError(f'unknown model {spec!r}: not a world-model config name (known: '
                      f'{", ".join(config_names())}){hint} and no checkpoint folder at '
                      f'{folder.resolve()}')
+
+
+def _random_model(name: str, target: torch.device, seed: int) -> LoadedModel:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        model = CtrlWorldModel.from_config(name)
+    return LoadedModel(model.to(target).eval(), name, f'{RANDOM_PREFIX}{name}', True, '')
 
 
 def default_history_indices(num_history: int) -> Tuple[int, ...]:
@@ -205,13 +225,14 @@ def load_initial_observation(config: WorldModelNodeConfig, view_size: Tuple[int,
             joints = config.initial_joints or tuple(DROID_RESET_POSE)
             observation = from_image_files(config.initial_images, joints,
                                            config.initial_gripper)
-        else:
+        elif source == NEUTRAL or not SIM_START.is_file():
             observation = neutral_observation(*view_size, config.initial_joints,
                                               config.initial_gripper)
             return observation, (
-                'no initial_observation or initial_images configured: episodes start from a '
-                'neutral grey scene at the given or DROID reset joints; the world model has '
-                'nothing real to imagine from')
+                'episodes start from a neutral grey scene at the given or DROID reset joints; '
+                'the world model has nothing real to imagine from')
+        else:
+            observation = from_episode_bag(SIM_START)
     except (OSError, ValueError, BagError) as error:
         raise SetupError(f'cannot read the initial observation: {error}') from None
     if observation.num_views != 3:

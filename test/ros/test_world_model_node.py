@@ -180,10 +180,19 @@ def test_initial_observation_from_image_files(tmp_path):
     assert warning is None and observation.images.shape == (3, 20, 30, 3)
     assert np.allclose(observation.joint_position, joints)
     assert observation.gripper_position == 0.5
-    observation, warning = load_initial_observation(WorldModelNodeConfig(), VIEW_SHAPE,
-                                                    RobotDescription())
+    observation, warning = load_initial_observation(
+        WorldModelNodeConfig(initial_observation='neutral'), VIEW_SHAPE, RobotDescription())
     assert 'neutral' in warning and np.allclose(observation.joint_position, DROID_RESET_POSE)
     assert observation.images.shape == (3, *VIEW_SHAPE, 3)
+
+
+def test_the_default_initial_observation_is_the_shipped_simulator_frame():
+    observation, warning = load_initial_observation(WorldModelNodeConfig(), VIEW_SHAPE,
+                                                    RobotDescription())
+    assert warning is None
+    assert observation.images.shape == (3, 192, 320, 3) and observation.images.std() > 20
+    assert np.allclose(observation.joint_position, DROID_RESET_POSE)
+    assert 'block' in observation.instruction
 
 
 @pytest.mark.shared_data
