@@ -5,7 +5,7 @@ import sys
 from typing import Optional, Sequence
 
 from ctrl_world_ros import __version__
-from ctrl_world_ros.cli import adapter, model
+from ctrl_world_ros.cli import adapter, bag, evaluate, model, sim, train
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -16,7 +16,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--version', action='version', version=f'%(prog)s {__version__}')
     groups = parser.add_subparsers(dest='group', required=True, metavar='COMMAND')
     adapter.add_parser(groups)
+    bag.add_parser(groups)
+    evaluate.add_parser(groups)
     model.add_parser(groups)
+    sim.add_parser(groups)
+    train.add_parser(groups)
     return parser
 
 

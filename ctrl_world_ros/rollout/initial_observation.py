@@ -162,7 +162,8 @@ def from_episode_bag(path: PathLike, image_topics: Sequence[str] = topics.IMAGE_
         views = [image_to_rgb(_first_message(reader, topic, path)) for topic in image_topics]
         state = _first_message(reader, joint_states_topic, path)
         instruction = reader.metadata.instruction if reader.metadata else ''
-        if not instruction and topics.INSTRUCTION in available:
+        if not instruction and topics.INSTRUCTION in available \
+                and available[topics.INSTRUCTION].message_count:
             instruction = str(_first_message(reader, topics.INSTRUCTION, path).data)
     shapes = {view.shape for view in views}
     if len(shapes) != 1:

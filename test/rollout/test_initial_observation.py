@@ -98,6 +98,19 @@ def test_episode_bag_gives_its_first_frame_joints_and_instruction(tmp_path):
         from_episode_bag(path, image_topics=('/missing/image',))
 
 
+def test_episode_bag_without_an_instruction_message_starts_without_one(tmp_path):
+    path = tmp_path / 'episode.mcap'
+    with EpisodeWriter(path, {'model_name': 'tiny'}) as writer:
+        writer.register_default_topics()  # /droid/instruction exists, but stays empty
+        for topic, view in zip(topics.IMAGE_TOPICS, _views()):
+            writer.write(topic, _image_message(view, 0), 0)
+        writer.write(topics.JOINT_STATES, {'header': {'stamp': {'sec': 0, 'nanosec': 0}},
+                                           'name': [], 'position': [0.1] * 7,
+                                           'velocity': [], 'effort': []}, 0)
+    observation = from_episode_bag(path)
+    assert observation.instruction == '' and np.allclose(observation.joint_position, 0.1)
+
+
 @pytest.mark.shared_data
 def test_droid_train_files_without_a_joints_field_use_the_15hz_state(droid_dir):
     annotation = droid_dir / 'droid_subset' / 'annotation' / 'train' / '0.json'
