@@ -3,12 +3,16 @@
 Messages are serialised with ``rclpy.serialization.serialize_message`` and written as raw
 CDR bytes by :class:`ctrl_world_ros.bag.EpisodeWriter`, stamped with the episode's
 simulated time, so a file holds byte for byte the messages that went over the wire.
-Thread-safe: a node records from its executor threads and its worker thread.
+Thread-safe: a node records from its executor threads and its worker thread. Serialising,
+writing, compressing and fsyncing happen on the recorder's own writer thread, in the
+order ``record`` was called, so publishing never waits for the disk; ``close_episode``
+waits until everything recorded before it is in the file.
 """
 
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
+import queue
 import threading
 from typing import Any, Dict, Optional, Sequence, Union
 
@@ -60,6 +64,11 @@ class EpisodeRecorder:
         self._attachments = dict(attachments or {})
         self._lock = threading.Lock()
         self._writer: Optional[EpisodeWriter] = None
+        self._errors: Dict[int, BaseException] = {}
+        self._queue: 'queue.SimpleQueue' = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._drain, name='episode_recorder',
+                                        daemon=True)
+        self._thread.start()
 
     @property
     def folder(self) -> Path:
@@ -95,24 +104,60 @@ class EpisodeRecorder:
         return path
 
     def record(self, topic: str, message: Any, time_ns: int) -> bool:
-        """Write one message at sim time ``time_ns``; return False when no episode is open."""
-        data = serialize_message(message)
+        """Queue one message at sim time ``time_ns``; return False when no episode is open.
+
+        The message must not be changed afterwards (it is serialised on the writer thread).
+        """
         with self._lock:
             if self._writer is None:
                 return False
-            self._writer.write(topic, data, log_time_ns=max(int(time_ns), 0))
+            self._queue.put((self._writer, 'write', (topic, message, max(int(time_ns), 0))))
             return True
 
     def end_chunk(self) -> None:
         """Push the messages of a finished chunk to disk (crash safety)."""
         with self._lock:
             if self._writer is not None:
-                self._writer.flush_chunk()
+                self._queue.put((self._writer, 'flush', None))
 
     def close_episode(self, outcome: Optional[str] = None) -> Optional[EpisodeSummary]:
-        """Finish the open episode file (setting ``outcome`` if given); None if none open."""
+        """Finish the open episode file (setting ``outcome`` if given); None if none open.
+
+        Raises the first error the writer thread met in this episode, after closing.
+        """
         with self._lock:
             writer, self._writer = self._writer, None
         if writer is None:
             return None
-        return writer.close(outcome=outcome, labeller=self._labeller if outcome else '')
+        done = threading.Event()
+        result: Dict[str, Any] = {}
+        self._queue.put((writer, 'close', (outcome, result, done)))
+        done.wait()
+        error = self._errors.pop(id(writer), None) or result.get('error')
+        if error is not None:
+            raise error
+        return result['summary']
+
+    def _drain(self) -> None:
+        """Writer thread: apply the queued operations in order."""
+        while True:
+            writer, operation, payload = self._queue.get()
+            try:
+                if operation == 'write':
+                    if id(writer) not in self._errors:
+                        topic, message, time_ns = payload
+                        writer.write(topic, serialize_message(message), log_time_ns=time_ns)
+                elif operation == 'flush':
+                    if id(writer) not in self._errors:
+                        writer.flush_chunk()
+                else:
+                    outcome, result, done = payload
+                    try:
+                        result['summary'] = writer.close(
+                            outcome=outcome, labeller=self._labeller if outcome else '')
+                    except Exception as error:  # noqa: B902 - re-raised by close_episode
+                        result['error'] = error
+                    finally:
+                        done.set()
+            except Exception as error:  # noqa: B902 - re-raised by close_episode
+                self._errors.setdefault(id(writer), error)
