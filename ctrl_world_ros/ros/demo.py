@@ -7,8 +7,9 @@ recorded MCAP episode to an mp4 and a PNG contact sheet. Prints the three paths.
 
     python -m ctrl_world_ros.ros.demo [--model default] [--chunks 3] [--record-folder recordings]
 
-No trained weights ship with the package: the default model has RANDOM weights, so the
-imagined frames are noise; the demo shows the plumbing (timing, topics, recording).
+The default model is the small one shipped in the package, trained on the reference
+simulator (its model card: ``ctrl_world_ros/model/assets/default/MODEL_CARD.md``); the
+episode starts from the shipped simulator start frame.
 """
 
 import argparse
@@ -32,7 +33,9 @@ from std_srvs.srv import Trigger
 
 from ctrl_world_ros.bag.export import export_contact_sheet, export_episode_video
 from ctrl_world_ros.model.config import config_names
+from ctrl_world_ros.model.shipped import shipped_checkpoint
 from ctrl_world_ros.robot.actions import CONTROL_HZ
+from ctrl_world_ros.ros.world_model_setup import RANDOM_PREFIX
 
 NODE_MODULE = 'ctrl_world_ros.ros.world_model_node'
 RESET_SERVICE = '/world_model_node/reset'
@@ -43,8 +46,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     """Parse the demo's command line."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--model', default='default',
-                        help='world model: config name or checkpoint folder (default: '
-                        "'default', random weights)")
+                        help="world model: 'default' (the shipped trained model), a config "
+                             "name, 'random:NAME' or a checkpoint folder")
     parser.add_argument('--device', default='cpu', help='torch device (default: cpu)')
     parser.add_argument('--steps', type=int, default=0,
                         help='sampler steps (default 0: the fast preset)')
@@ -157,10 +160,12 @@ def run(args: argparse.Namespace) -> int:
     """Run the demo; return the exit status."""
     record_folder = Path(args.record_folder).expanduser().resolve()
     record_folder.mkdir(parents=True, exist_ok=True)
-    if args.model in config_names():
-        print(f'WARNING: model {args.model!r} is a config name: the world model has RANDOM, '
-              'UNTRAINED weights and imagines noise. Pass --model CHECKPOINT_FOLDER for real '
-              'predictions.', file=sys.stderr)
+    name = args.model[len(RANDOM_PREFIX):] if args.model.startswith(RANDOM_PREFIX) else None
+    if name in config_names() or (args.model in config_names()
+                                  and shipped_checkpoint(args.model) is None):
+        print(f'WARNING: model {args.model!r} has RANDOM, UNTRAINED weights and imagines '
+              'noise. Use --model default (the shipped trained model) or a checkpoint '
+              'folder for real predictions.', file=sys.stderr)
     env = demo_environment()
     for name in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID'):
         os.environ[name] = env[name]  # this process's client joins the same graph
