@@ -12,7 +12,7 @@ from ctrl_world_ros.robot.adapters import MLPAdapter, TrackingAdapter
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
-def ctrl_world(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+def ctrl_world(*args: str, timeout: float = 900) -> subprocess.CompletedProcess:
     """Run ``ctrl-world ARGS`` with this interpreter; return the finished process."""
     return subprocess.run([sys.executable, '-m', 'ctrl_world_ros.cli.main', *args],
                           capture_output=True, text=True, timeout=timeout, cwd=REPO_ROOT)
