@@ -67,6 +67,13 @@ def test_wheel_installs_ament_marker_manifest_config_and_docs(wheel):
             assert share + 'ctrl_world_ros/' + relative in names
 
 
+def test_wheel_ships_the_default_model_and_the_start_frame(wheel):
+    names = set(wheel.namelist())
+    for relative in ('config.json', 'model.safetensors', 'metadata.json', 'MODEL_CARD.md'):
+        assert 'ctrl_world_ros/model/assets/default/' + relative in names
+    assert 'ctrl_world_ros/model/assets/sim_start.mcap' in names
+
+
 def test_wheel_declares_console_entry_points(wheel):
     (entry_points,) = [n for n in wheel.namelist() if n.endswith('entry_points.txt')]
     text = wheel.read(entry_points).decode()
