@@ -152,7 +152,6 @@ class EpisodeWriter:
         self._lock = threading.Lock()
         self._main_busy = False
         self._pending: Optional[Tuple['SignalFinaliser', int]] = None
-        self._closed_by: Optional[Tuple['SignalFinaliser', int]] = None
         self._topics: Dict[str, _Topic] = {}
         self._schemas: Dict[Tuple[str, str, bytes], int] = {}
         self._message_count = 0
@@ -455,11 +454,6 @@ class _WriterLock:
         writer._lock.acquire()
         if writer._closed and not self._allow_closed:
             self.__exit__(None, None, None)
-            if self._main and writer._closed_by is not None:
-                # The signal's exception was lost (e.g. raised inside a __del__, which
-                # Python swallows): hand the signal on again instead of a write error.
-                finaliser, signum = writer._closed_by
-                finaliser.pass_on(signum, None)
             raise EpisodeClosedError(f'episode {writer.path} is closed')
 
     def __exit__(self, exc_type, exc, traceback) -> None:
@@ -489,7 +483,6 @@ class SignalFinaliser:
             raise RuntimeError('signal handlers can only be installed from the main thread')
         self._writer = writer
         self._previous: Dict[int, Any] = {}
-        self._handed_on: Dict[int, Any] = {}
         for signum in signals:
             self._previous[signum] = signal.signal(signum, self._handle)
 
@@ -506,17 +499,11 @@ class SignalFinaliser:
 
     def finalise(self, signum: int, frame: Any) -> None:
         """Close the writer, restore the handlers and pass the signal on."""
-        self._handed_on = dict(self._previous) or self._handed_on
+        previous = self._previous.get(signum, signal.SIG_DFL)
         try:
             self._writer.close()
         finally:
-            self._writer._closed_by = (self, int(signum))
             self.uninstall()
-        self.pass_on(signum, frame)
-
-    def pass_on(self, signum: int, frame: Any) -> None:
-        """Run the handler that was installed before this one for ``signum``."""
-        previous = self._handed_on.get(signum, signal.SIG_DFL)
         if callable(previous):
             previous(signum, frame)
         elif previous != signal.SIG_IGN:
