@@ -8,6 +8,7 @@ by the signal's usual path) and the final summary is printed as one JSON line.
 
 import argparse
 import json
+import signal
 import sys
 
 import numpy as np
@@ -51,6 +52,9 @@ def main() -> int:
     parser.add_argument('--height', type=int, default=48)
     parser.add_argument('--width', type=int, default=64)
     args = parser.parse_args()
+    # Behave like a process started from a terminal: a non-interactive shell starts
+    # background jobs (e.g. `bash .ci/run &`) with SIGINT ignored, which children inherit.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     writer = EpisodeWriter(args.path, {'model_name': 'tiny', 'seed': 1, 'instruction': 'wave'},
                            compression='zstd')
     writer.register_topic(T.JOINT_STATES, T.JOINT_STATE_TYPE, 'reliable')
