@@ -157,10 +157,15 @@ def _trainable(model: CtrlWorldModel) -> List[torch.nn.Parameter]:
     return [p for p in model.parameters() if id(p) not in frozen]
 
 
+def precision_mode(config: TrainConfig, device: torch.device) -> str:
+    """Return the resolved mixed precision: 'no', 'bf16' or 'fp16' ('auto': bf16 on CUDA)."""
+    if config.mixed_precision == 'auto':
+        return 'bf16' if device.type == 'cuda' else 'no'
+    return config.mixed_precision
+
+
 def _autocast(config: TrainConfig, device: torch.device):
-    mode = config.mixed_precision
-    if mode == 'auto':
-        mode = 'bf16' if device.type == 'cuda' else 'no'
+    mode = precision_mode(config, device)
     if mode == 'no':
         return torch.autocast(device.type, enabled=False)
     return torch.autocast(device.type, dtype=torch.bfloat16 if mode == 'bf16' else torch.float16)
@@ -334,6 +339,9 @@ def train_world_model(model: CtrlWorldModel, cache: LatentCache, out, config: Tr
     bar = tqdm(total=config.steps, initial=step, desc='train world model', unit='step',
                disable=not (progress and parallel.main))
     started = time.monotonic()
+    # fp16 needs loss scaling (gradients underflow otherwise); a no-op for bf16 and fp32.
+    scaler = torch.amp.GradScaler(device.type,
+                                  enabled=precision_mode(config, device) == 'fp16')
     model.train()
     while step < config.steps:
         for group in optimizer.param_groups:
@@ -343,9 +351,11 @@ def train_world_model(model: CtrlWorldModel, cache: LatentCache, out, config: Tr
         with _autocast(config, device):
             loss = network(latents.to(device), poses.to(device), generator)
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        scaler.scale(loss).backward()
+        scaler.unscale_(optimizer)
         grad_norm = torch.nn.utils.clip_grad_norm_(_trainable(model), config.grad_clip)
-        optimizer.step()
+        scaler.step(optimizer)  # skips the step when fp16 gradients overflowed
+        scaler.update()
         if ema is not None:
             _update_ema(ema, model, config.ema_decay)
         step += 1

@@ -180,3 +180,14 @@ def test_ablation_recipes_reuse_a_trained_vae(tmp_path):
     with pytest.raises(ValueError, match='not the'):
         save_checkpoint(_model(), tmp_path / 'tiny_vae')
         initial_model(recipe, None, tmp_path / 'tiny_vae')
+
+
+@pytest.mark.parametrize('precision', ['bf16', 'fp16'])
+def test_mixed_precision_training_runs(tiny_cache, tmp_path, precision):
+    model, cache = tiny_cache
+    config = TrainConfig(steps=2, mixed_precision=precision, ema_decay=0.0, validate_every=0,
+                         checkpoint_every=2, batch_size=2, warmup_steps=1,
+                         history_indices=(0, -1))
+    final = train_world_model(_model(), cache, tmp_path / precision, config, progress=False)
+    state = load_checkpoint(final).state_dict()
+    assert all(torch.isfinite(t).all() for t in state.values() if t.is_floating_point())
