@@ -73,7 +73,9 @@ class RobotState:
 
 @dataclass(frozen=True)
 class ChunkPrediction:
-    """The imagined observations of the N valid steps of one chunk.
+    """The observations of N control steps: an imagined chunk, simulated steps, a start frame.
+
+    The robot nodes publish all three in this form.
 
     Attributes:
         images: [N, V, H, W, 3] uint8 RGB.
@@ -81,7 +83,7 @@ class ChunkPrediction:
         joint_velocity: [N, 7] rad/s.
         gripper_position: [N], 0 open .. 1 closed.
         pose: [N, 7] flange xyz (m), euler xyz (rad), gripper.
-        steps: [N] control step of each row since the episode started (first = 1).
+        steps: [N] control step of each row since the episode started (0 = the start).
 
     """
 

@@ -152,33 +152,6 @@ class WarningThrottle:
 
 
 @dataclass(frozen=True)
-class RobotSteps:
-    """The observations of N control steps (the world model's ``ChunkPrediction`` is one).
-
-    Attributes:
-        images: [N, 3, H, W, 3] uint8 RGB, views exterior_1, exterior_2, wrist.
-        joint_position: [N, 7] rad.
-        joint_velocity: [N, 7] rad/s.
-        gripper_position: [N], 0 open .. 1 closed.
-        pose: [N, >= 6] flange xyz (m) + euler xyz (rad) in the base frame (extras ignored).
-        steps: [N] control step of each row since the episode started (step 0 = the start).
-
-    """
-
-    images: np.ndarray
-    joint_position: np.ndarray
-    joint_velocity: np.ndarray
-    gripper_position: np.ndarray
-    pose: np.ndarray
-    steps: np.ndarray
-
-    @property
-    def num_steps(self) -> int:
-        """Return N, the number of control steps."""
-        return int(self.steps.shape[0])
-
-
-@dataclass(frozen=True)
 class RobotSetup:
     """What the base node needs to know of the robot a subclass prepared.
 
@@ -307,7 +280,7 @@ class RobotNode(Node):
     def _run_chunk(self, chunk: CommandChunk) -> Tuple[Any, Optional[Sequence[Any]]]:
         """Return the observations of a chunk's steps and one extra per step, or None (worker).
 
-        The observations have the attributes of :class:`RobotSteps` (steps numbered on
+        The observations are a ``rollout.engine.ChunkPrediction`` (steps numbered on
         from the last step published).
         """
         raise NotImplementedError

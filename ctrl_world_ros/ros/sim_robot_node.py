@@ -37,10 +37,11 @@ from std_srvs.srv import Trigger
 
 from ctrl_world_ros.bag.episode_metadata import EpisodeMetadata
 from ctrl_world_ros.rollout.command_buffer import CommandChunk
+from ctrl_world_ros.rollout.engine import ChunkPrediction
 from ctrl_world_ros.ros import conversions
 from ctrl_world_ros.ros.node_config import SetupError, VIEWS
 from ctrl_world_ros.ros.robot_interface import (
-    EpisodeStart, latched_qos, RobotNode, RobotSetup, RobotSteps, run_node)
+    EpisodeStart, latched_qos, RobotNode, RobotSetup, run_node)
 from ctrl_world_ros.ros.sim_robot_config import NEXT_SEED, SimRobotNodeConfig
 from ctrl_world_ros.sim.env import DroidSimEnv, Observation
 
@@ -144,7 +145,7 @@ class SimRobotNode(RobotNode):
                 'target_moved': checks.target_moved,
                 'moved_distractors': list(checks.moved_distractors)}
 
-    def _run_chunk(self, chunk: CommandChunk) -> Tuple[RobotSteps, List[_StepTruth]]:
+    def _run_chunk(self, chunk: CommandChunk) -> Tuple[ChunkPrediction, List[_StepTruth]]:
         observations, truths = [], []
         episode = self._episode
         for velocity, gripper in zip(chunk.velocities, chunk.gripper):
@@ -196,9 +197,9 @@ class SimRobotNode(RobotNode):
                                                k=self._intrinsics[view])
 
 
-def _steps(observations: Sequence[Observation]) -> RobotSteps:
-    """Return the observations of consecutive simulator steps as :class:`RobotSteps`."""
-    return RobotSteps(
+def _steps(observations: Sequence[Observation]) -> ChunkPrediction:
+    """Return the observations of consecutive simulator steps as :class:`ChunkPrediction`."""
+    return ChunkPrediction(
         images=np.stack([np.stack([o.images[view] for view in VIEWS]) for o in observations]),
         joint_position=np.stack([o.joint_position for o in observations]),
         joint_velocity=np.stack([o.joint_velocity for o in observations]),

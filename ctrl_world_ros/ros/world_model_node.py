@@ -25,7 +25,7 @@ from ctrl_world_ros.rollout.command_buffer import CommandChunk
 from ctrl_world_ros.rollout.engine import ChunkPrediction
 from ctrl_world_ros.ros.node_config import WorldModelNodeConfig
 from ctrl_world_ros.ros.robot_interface import (
-    EpisodeStart, latched_qos, RobotNode, RobotSetup, RobotSteps, run_node)
+    EpisodeStart, latched_qos, RobotNode, RobotSetup, run_node)
 from ctrl_world_ros.ros.world_model_setup import (
     build_engine, load_initial_observation, load_world_model, robot_description)
 
@@ -88,7 +88,7 @@ class WorldModelNode(RobotNode):
         seed = config.seed + episode - 1
         observation = replace(self._observation, instruction=self._instruction)
         state = self._engine.reset(observation, seed=seed)
-        first = RobotSteps(
+        first = ChunkPrediction(
             images=self._engine.image[None], joint_position=state.joint_position[None],
             joint_velocity=np.zeros((1, 7)), gripper_position=np.array([state.gripper_position]),
             pose=state.pose[None], steps=np.array([0]))
