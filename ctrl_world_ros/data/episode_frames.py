@@ -17,7 +17,7 @@ does to its initial observation).
 from dataclasses import dataclass
 import json
 from pathlib import Path
-from typing import Iterable, List, Sequence, Tuple, Union
+from typing import Iterable, List, Sequence, Union
 
 import cv2
 import numpy as np
@@ -109,9 +109,9 @@ def read_mcap_episode(path: PathLike, height: int, width: int,
             raise ValueError(f'{path}: image topics hold {sorted(counts)} frames; need the '
                              'same non-zero count on every view')
         joints = reader.joint_states(T.JOINT_STATES, num_joints=8)
-        poses = [item.message.pose for item in reader.messages(T.CARTESIAN_POSE)]
-        pose_times = np.asarray([item.log_time_ns
-                                 for item in reader.messages(T.CARTESIAN_POSE)], np.int64)
+        pose_items = list(reader.messages(T.CARTESIAN_POSE))
+        poses = [item.message.pose for item in pose_items]
+        pose_times = np.asarray([item.log_time_ns for item in pose_items], np.int64)
         actions = np.asarray([np.asarray(item.message.data, np.float64)
                               for item in reader.messages(T.ACTION)
                               if len(item.message.data) == 8]).reshape(-1, 8)
@@ -216,10 +216,3 @@ def find_episodes(paths: Iterable[PathLike]) -> List[Path]:
     if not found:
         raise FileNotFoundError(f'no episodes in {", ".join(map(str, paths))}')
     return found
-
-
-def split_episodes(paths: Sequence[Path], frames: Sequence[EpisodeFrames],
-                   split: str) -> Tuple[List[Path], List[EpisodeFrames]]:
-    """Keep the episodes of one split ('train' or 'val')."""
-    kept = [(p, f) for p, f in zip(paths, frames) if f.split == split]
-    return [p for p, _ in kept], [f for _, f in kept]

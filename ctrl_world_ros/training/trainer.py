@@ -232,9 +232,10 @@ def _resume(folder: Path, model: CtrlWorldModel, ema: Optional[CtrlWorldModel],
     return int(state['step'])
 
 
-def _update_ema(ema: CtrlWorldModel, model: CtrlWorldModel, decay: float) -> None:
+def _update_ema(targets: Sequence[torch.Tensor], sources: Sequence[torch.Tensor],
+                decay: float) -> None:
     with torch.no_grad():
-        for target, source in zip(_trainable(ema), _trainable(model)):
+        for target, source in zip(targets, sources):
             target.lerp_(source.detach(), 1.0 - decay)
 
 
@@ -301,7 +302,8 @@ def train_world_model(model: CtrlWorldModel, cache: LatentCache, out, config: Tr
         device = torch.device('cuda', int(os.environ.get('LOCAL_RANK', '0')))
     model = model.to(device)
     model.vae.requires_grad_(False)
-    for parameter in _trainable(model):
+    trainable = _trainable(model)
+    for parameter in trainable:
         parameter.requires_grad_(True)
     ema = None
     if config.ema_decay > 0:
@@ -309,7 +311,8 @@ def train_world_model(model: CtrlWorldModel, cache: LatentCache, out, config: Tr
         ema.load_state_dict(model.state_dict())
         ema.requires_grad_(False)
         ema.eval()
-    optimizer = torch.optim.AdamW(_trainable(model), lr=config.learning_rate,
+    ema_targets = _trainable(ema) if ema is not None else []
+    optimizer = torch.optim.AdamW(trainable, lr=config.learning_rate,
                                   weight_decay=config.weight_decay)
     step = 0
     resume_from = latest_checkpoint(out)
@@ -353,11 +356,11 @@ def train_world_model(model: CtrlWorldModel, cache: LatentCache, out, config: Tr
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.unscale_(optimizer)
-        grad_norm = torch.nn.utils.clip_grad_norm_(_trainable(model), config.grad_clip)
+        grad_norm = torch.nn.utils.clip_grad_norm_(trainable, config.grad_clip)
         scaler.step(optimizer)  # skips the step when fp16 gradients overflowed
         scaler.update()
         if ema is not None:
-            _update_ema(ema, model, config.ema_decay)
+            _update_ema(ema_targets, trainable, config.ema_decay)
         step += 1
         bar.update(1)
         bar.set_postfix(loss=f'{loss.item():.4f}')
