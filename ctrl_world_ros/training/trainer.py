@@ -52,6 +52,9 @@ class TrainConfig:
         batch_size: samples per step and per process.
         learning_rate: AdamW peak learning rate (linear warm-up, cosine decay to 10%).
         warmup_steps: warm-up steps.
+        cycle_steps: restart the schedule (warm-up and cosine) every this many steps
+            (0: one cosine over all ``steps``). A run extended past its schedule with the
+            old length as the cycle continues it with a second cycle.
         weight_decay: AdamW weight decay.
         grad_clip: gradient norm clip (the reference: 1.0).
         ema_decay: EMA decay of the weights that are saved (0: no EMA).
@@ -69,6 +72,7 @@ class TrainConfig:
     batch_size: int = 8
     learning_rate: float = 3e-4
     warmup_steps: int = 200
+    cycle_steps: int = 0
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     ema_decay: float = 0.999
@@ -83,11 +87,14 @@ class TrainConfig:
     def __post_init__(self) -> None:
         """Validate the fields."""
         for name, minimum in (('steps', 1), ('batch_size', 1), ('warmup_steps', 0),
-                              ('checkpoint_every', 1), ('validate_every', 0),
-                              ('log_every', 1), ('seed', 0)):
+                              ('cycle_steps', 0), ('checkpoint_every', 1),
+                              ('validate_every', 0), ('log_every', 1), ('seed', 0)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
                 raise ValueError(f'{name} must be an int >= {minimum}, got {value!r}')
+        if self.cycle_steps and self.warmup_steps >= self.cycle_steps:
+            raise ValueError(f'warmup_steps ({self.warmup_steps}) must be shorter than '
+                             f'cycle_steps ({self.cycle_steps})')
         if not self.learning_rate > 0 or not self.grad_clip > 0 or self.weight_decay < 0:
             raise ValueError('learning_rate and grad_clip must be > 0, weight_decay >= 0')
         if not 0.0 <= self.ema_decay < 1.0:
@@ -349,7 +356,7 @@ def train_world_model(model: CtrlWorldModel, cache: LatentCache, out, config: Tr
     while step < config.steps:
         for group in optimizer.param_groups:
             group['lr'] = learning_rate_at(step, config.learning_rate, config.warmup_steps,
-                                           config.steps)
+                                           config.steps, config.cycle_steps)
         latents, poses = sampler.batch(rng, config.batch_size)
         with _autocast(config, device):
             loss = network(latents.to(device), poses.to(device), generator)

@@ -59,8 +59,15 @@ class VAETrainConfig:
                 raise ValueError(f'{name} must be >= 0, got {getattr(self, name)!r}')
 
 
-def learning_rate_at(step: int, peak: float, warmup: int, total: int) -> float:
-    """Return the learning rate of ``step``: linear warm-up, cosine decay to 10% of peak."""
+def learning_rate_at(step: int, peak: float, warmup: int, total: int,
+                     cycle: int = 0) -> float:
+    """Return the learning rate of ``step``: linear warm-up, cosine decay to 10% of peak.
+
+    With ``cycle`` > 0 the schedule restarts (warm-up included) every ``cycle`` steps
+    (cosine with warm restarts, SGDR); ``total`` is then unused.
+    """
+    if cycle:
+        step, total = step % cycle, cycle
     if warmup and step < warmup:
         return peak * (step + 1) / warmup
     progress = min(max((step - warmup) / max(total - warmup, 1), 0.0), 1.0)

@@ -19,7 +19,8 @@ from ctrl_world_ros.training.pipeline import initial_model
 from ctrl_world_ros.training.recipes import get_recipe
 from ctrl_world_ros.training.trainer import (
     latest_checkpoint, STATE_FILE, train_world_model, TrainConfig, WindowSampler)
-from ctrl_world_ros.training.vae import measure_scaling_factor, train_vae, VAETrainConfig
+from ctrl_world_ros.training.vae import (
+    learning_rate_at, measure_scaling_factor, train_vae, VAETrainConfig)
 
 TINY_TRAIN = {'batch_size': 2, 'warmup_steps': 2, 'checkpoint_every': 4,
               'validate_every': 4, 'log_every': 1, 'history_indices': (0, -1)}
@@ -126,6 +127,31 @@ def test_training_resumes_and_writes_checkpoints(tiny_cache, tmp_path):
     raw = state['weights']
     name = next(n for n in raw if n.startswith('unet.'))
     assert not torch.equal(trained.state_dict()[name], raw[name])  # EMA weights shipped
+
+
+def test_learning_rate_restarts_every_cycle():
+    peak = 1e-3
+    one_cosine = [learning_rate_at(s, peak, 10, 100) for s in range(100)]
+    restarted = [learning_rate_at(s, peak, 10, 200, cycle=100) for s in range(200)]
+    assert restarted[:100] == one_cosine and restarted[100:] == one_cosine
+    assert learning_rate_at(99, peak, 10, 200) > one_cosine[99]  # no cycle: one long cosine
+    with pytest.raises(ValueError, match='cycle_steps'):
+        TrainConfig(warmup_steps=100, cycle_steps=100)
+    with pytest.raises(ValueError, match='cycle_steps'):
+        TrainConfig(cycle_steps=-1)
+
+
+def test_an_extended_run_continues_with_a_second_cycle(tiny_cache, tmp_path):
+    model, cache = tiny_cache
+    out = tmp_path / 'run'
+    first = TrainConfig(steps=6, cycle_steps=6, **TINY_TRAIN)
+    train_world_model(model, cache, out, first, progress=False)
+    train_world_model(load_checkpoint(out / 'final'), cache, out,
+                      replace(first, steps=12), progress=False)
+    rates = [json.loads(line)['lr'] for line in (out / 'metrics.jsonl').read_text().splitlines()]
+    assert len(rates) == 12
+    assert rates[6:] == pytest.approx(rates[:6])  # the warm-up and the decay again
+    assert rates[6] > rates[5]  # restarted, not decayed further
 
 
 def test_training_lowers_the_loss(tiny_cache, tmp_path):
