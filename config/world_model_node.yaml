@@ -13,7 +13,8 @@ world_model_node:
     # torch CPU threads (0 = torch default)
     torch_threads: 0
     # diffusion sampler preset: 'fast' (8 Euler steps), 'official' (50 Euler steps, as
-    # Ctrl-World) or 'accurate' (25 Heun steps)
+    # Ctrl-World), 'accurate' (25 Heun steps) or 'fidelity' (4 Euler steps, the default
+    # model's best open-loop PSNR)
     sampler_preset: fast
     # sampler steps (0 = the preset's)
     steps: 0

@@ -133,6 +133,10 @@ class SamplerConfig:
 #: below ~50 denoiser evaluations, and starting at 80 rather than 700 helps both at few
 #: steps); its quality loss against 'official' is to be measured on trained weights.
 #: 'accurate' is Heun at the official cost (49 evaluations), closer to the exact ODE.
+#: 'fidelity' is the shipped default model's best open-loop setting: 4 Euler steps, CFG 1 to
+#: 1.5, chosen with bench/sampler_sweep.py on a selection set of simulator episodes (not the
+#: test set); fewer steps end nearer the conditional mean, which scores higher PSNR and SSIM
+#: than the sharper 8-step 'fast' samples, at half its cost.
 SAMPLER_PRESETS: Mapping[str, SamplerConfig] = MappingProxyType({
     'official': SamplerConfig(method='euler', steps=50, min_guidance=1.0, max_guidance=2.0,
                               cfg_mode='batched', dtype='bfloat16'),
@@ -140,6 +144,8 @@ SAMPLER_PRESETS: Mapping[str, SamplerConfig] = MappingProxyType({
                           max_guidance=2.0, cfg_mode='batched', dtype='bfloat16'),
     'accurate': SamplerConfig(method='heun', steps=25, min_guidance=1.0, max_guidance=2.0,
                               cfg_mode='batched', dtype='bfloat16'),
+    'fidelity': SamplerConfig(method='euler', steps=4, sigma_max=80.0, min_guidance=1.0,
+                              max_guidance=1.5, cfg_mode='batched', dtype='bfloat16'),
 })
 
 

@@ -64,7 +64,7 @@ class ReplayConfig:
             weights) or a checkpoint folder.
         device: torch device.
         adapter: joint-velocity adapter spec ('tracking', 'naive', 'mlp', 'official:PATH').
-        sampler_preset: 'fast', 'official' or 'accurate'.
+        sampler_preset: a name of ``SAMPLER_PRESETS`` ('fast', 'official', 'accurate', ...).
         steps: sampler steps (0 = the preset's).
         guidance: classifier-free guidance weight (0 = the preset's).
         history_mode: 'stride' or 'pose'.

@@ -47,7 +47,7 @@ SHARED_CHOICES: Mapping[str, Tuple[str, ...]] = MappingProxyType({
 """Allowed values of the fixed-set string parameters every robot node has."""
 
 CHOICES: Mapping[str, Tuple[str, ...]] = MappingProxyType({
-    'sampler_preset': ('fast', 'official', 'accurate'),
+    'sampler_preset': ('fast', 'official', 'accurate', 'fidelity'),
     'history_mode': ('stride', 'pose'),
     'frame_fill': ('hold', 'interpolate'),
     **SHARED_CHOICES,
@@ -379,7 +379,8 @@ class WorldModelNodeConfig(RobotNodeConfig):
     torch_threads: int = param(0, 'torch CPU threads (0 = torch default)')
     sampler_preset: str = param(
         'fast', "diffusion sampler preset: 'fast' (8 Euler steps), 'official' (50 Euler "
-        "steps, as Ctrl-World) or 'accurate' (25 Heun steps)")
+        "steps, as Ctrl-World), 'accurate' (25 Heun steps) or 'fidelity' (4 Euler steps, "
+        "the default model's best open-loop PSNR)")
     steps: int = param(0, "sampler steps (0 = the preset's)")
     guidance: float = param(
         0.0, 'classifier-free guidance weight of the last future frame, >= 1 (0 = the '

@@ -153,6 +153,7 @@ def test_presets():
         assert get_sampler_preset(name) is preset
         assert preset.evaluations < 60
     assert get_sampler_preset('fast').evaluations < official.evaluations
+    assert get_sampler_preset('fidelity').evaluations < get_sampler_preset('fast').evaluations
     with pytest.raises(ValueError, match="preset 'ofical'.*did you mean 'official'"):
         get_sampler_preset('ofical')
     with pytest.raises(ValueError, match=r"unknown sampler preset 'zzz' \(known: "):
