@@ -3,11 +3,13 @@
 ``default`` is the recipe of the model shipped in the package: the ``default`` config
 trained from scratch on the synthetic simulator dataset (``ctrl-world sim generate``
 with the recipe's dataset settings), VAE first, then the diffusion model on cached
-latents. ``svd_finetune`` fine-tunes the official-size model (imported with
-``ctrl-world model import-official``) with the reference's optimiser settings. ``tiny``
-exercises every stage in seconds (tests, smoke runs). The ``ablation_*`` recipes train the
-paper's ablations of ``default`` with its data and budget and its VAE (``--vae-from``):
-no memory (the current frame only), one pose token per chunk, a single view.
+latents: 6000 steps in two 3000-step cosine cycles (the first cycle alone was the model
+shipped before; a finished 3000-step run resumes into the second). ``svd_finetune``
+fine-tunes the official-size model (imported with ``ctrl-world model import-official``)
+with the reference's optimiser settings. ``tiny`` exercises every stage in seconds
+(tests, smoke runs). The ``ablation_*`` recipes train the paper's ablations of
+``default`` with its data and budget and its VAE (``--vae-from``): no memory (the
+current frame only), one pose token per chunk, a single view.
 """
 
 from dataclasses import dataclass, field
@@ -41,8 +43,9 @@ class Recipe:
 
 
 def _default_train(**changes) -> TrainConfig:
-    settings = {'steps': 3000, 'batch_size': 8, 'learning_rate': 3e-4, 'warmup_steps': 100,
-                'ema_decay': 0.995, 'checkpoint_every': 250, 'validate_every': 1000}
+    settings = {'steps': 6000, 'cycle_steps': 3000, 'batch_size': 8, 'learning_rate': 3e-4,
+                'warmup_steps': 100, 'ema_decay': 0.995, 'checkpoint_every': 250,
+                'validate_every': 1000}
     return TrainConfig(**{**settings, **changes})
 
 

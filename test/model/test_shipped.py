@@ -1,10 +1,13 @@
 """The model shipped in the package: present, small, documented, and what 'default' loads."""
 
+from dataclasses import asdict
+
 import pytest
 
 from ctrl_world_ros.model.checkpoint import load_checkpoint, read_metadata
 from ctrl_world_ros.model.shipped import MODEL_CARD, shipped_checkpoint, SIM_START
 from ctrl_world_ros.ros.world_model_setup import load_world_model, SetupError
+from ctrl_world_ros.training.recipes import get_recipe
 
 MAX_BYTES = 50 * 1024 * 1024
 
@@ -20,6 +23,10 @@ def test_the_default_model_ships_small_with_a_model_card():
     metadata = read_metadata(folder)['user']
     assert metadata['recipe'] == 'default' and metadata['step'] == metadata[
         'train_config']['steps']
+    recipe = asdict(get_recipe('default').train)
+    trained = {key: metadata['train_config'].get(key, 0) for key in recipe}
+    assert trained == {**recipe, 'history_indices': list(recipe['history_indices'])}, (
+        'the shipped model was not trained with the default recipe')
     model = load_checkpoint(folder)
     assert model.config.name == 'default'
     assert shipped_checkpoint('tiny') is None
