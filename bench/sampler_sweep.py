@@ -9,9 +9,8 @@ doubles the batch.
 
 Examples::
 
-    python bench/sampler_sweep.py --episodes data/sim_eval --max-clips 12 \\
-        --steps 4 8 16 --guidance 1 1.5 2 --out reports/sampler_sweep.json
-    python bench/sampler_sweep.py --episodes data/sim_eval --model runs/x/diffusion/final
+    python bench/sampler_sweep.py --episodes data/sim_select --steps 3 4 6 8 --guidance 1 2
+    python bench/sampler_sweep.py --episodes data/sim_select --model RUN/diffusion/final
 """
 
 import argparse
