@@ -378,15 +378,20 @@ def test_stream_mode_sends_one_action_per_tick_at_15_hz(sim):
         actions = sim.listener.since(mark, '/droid/action')
         arrivals = np.array(sim.listener.wall_times['/droid/action'][mark['/droid/action']:])
         status = sim.listener.statuses(mark)[-1]
-        # The simulator executes them 15 at a time (it batches commands as the world model);
-        # on a loaded machine its first batch can land after the 30th action.
-        _episode_states(sim.listener, mark)
+        # The simulator executes them 15 at a time (it batches commands as the world model):
+        # the first batch's 15 states come in one burst, where a robot that moved once per
+        # received action would spread them over 14 ticks (0.93 s). On a loaded machine
+        # that batch can land after the 30th action.
         sim.listener.wait_until(lambda: len(_episode_states(sim.listener, mark)) >= 16,
                                 lambda: 'the first executed batch of 15 actions')
         states = _episode_states(sim.listener, mark)
+        first = next(i for i, state in enumerate(sim.listener.since(mark, '/joint_states'))
+                     if state is states[0])  # step 0 of the episode
+        state_arrivals = sim.listener.wall_times['/joint_states'][mark['/joint_states']:]
+        batch = state_arrivals[first + 1:first + 16]
     finally:
         _stop(client)
-    assert (len(states) - 1) % 15 == 0, len(states)
+    assert len(batch) == 15 and batch[-1] - batch[0] < 0.5, np.diff(batch)
     assert all(len(action.data) == 8 for action in actions)
     rate = (len(arrivals) - 1) / (arrivals[-1] - arrivals[0])
     assert 12.0 < rate < 18.0, rate
