@@ -3,8 +3,11 @@
 ``ctrl-world evaluate quality --episodes PATH... --out DIR`` runs the paper's open-loop
 protocol (``ctrl_world_ros.evaluation.quality``): auto-regressive 1-s chunks driven by the
 recorded poses from each episode's first frame, scored per view with PSNR / SSIM on whole
-frames and on the moving region, against copy-last-frame and the VAE reconstruction.
-Writes ``quality.json``, ``quality.md`` and ``strip.png`` into DIR.
+frames and on the moving region, against copy-last-frame and the VAE reconstruction;
+the model under test is compared with every other method clip by clip (moving PSNR, 95 %
+bootstrap interval). Writes ``quality.json``, ``quality.md``, ``strip.png`` and
+``horizon.png`` (moving PSNR per 1-s chunk) into DIR. ``--block-persistence`` (simulator
+episodes) also counts how many of the blocks of the recording each model keeps in place.
 
 ``ctrl-world evaluate policies --policy SPEC... --out DIR`` ranks policies in imagination
 against the simulator; ``ctrl-world evaluate label PATH...`` labels imagined episodes by
@@ -17,9 +20,11 @@ from pathlib import Path
 
 from ctrl_world_ros.cli.policy_evaluation import add_commands as add_policy_commands
 from ctrl_world_ros.data.episode_frames import find_episodes
+from ctrl_world_ros.evaluation.comparison import paired_comparison
+from ctrl_world_ros.evaluation.persistence import persistence_table
 from ctrl_world_ros.evaluation.quality import (
     copy_last, imagine, load_clips, new_frames_per_chunk, score, vae_reconstruction)
-from ctrl_world_ros.evaluation.report import frame_strip, markdown_table
+from ctrl_world_ros.evaluation.report import frame_strip, horizon_plot, markdown_table
 from ctrl_world_ros.model.sampler import get_sampler_preset, SAMPLER_PRESETS
 from ctrl_world_ros.rollout.history import HISTORY_MODES, HistoryConfig
 from ctrl_world_ros.ros.world_model_setup import default_history_indices, load_world_model
@@ -34,7 +39,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     quality = commands.add_parser(
         'quality', help='open-loop prediction quality (PSNR / SSIM, moving region)',
         description='Score world models on held-out episodes; writes quality.json, '
-                    'quality.md and strip.png.')
+                    'quality.md, strip.png and horizon.png.')
     quality.add_argument('--episodes', nargs='+', required=True, metavar='PATH',
                          help='episode files or folders (MCAP or DROID layout)')
     quality.add_argument('--out', required=True, metavar='DIR', help='report folder')
@@ -51,6 +56,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     quality.add_argument('--max-clips', type=int, default=None, help='use at most N clips')
     quality.add_argument('--sampler', default='fast', choices=sorted(SAMPLER_PRESETS),
                          help='sampler preset')
+    quality.add_argument('--block-persistence', action='store_true',
+                         help="also score how many of the simulator's blocks each model "
+                              'keeps in place (ctrl_world_ros.evaluation.persistence)')
     quality.add_argument('--batch-size', type=int, default=4, help='clips per forward')
     quality.add_argument('--seed', type=int, default=0, help='sampling seed')
     quality.add_argument('--quiet', action='store_true', help='no progress bars')
@@ -87,6 +95,7 @@ def run_quality(args: argparse.Namespace) -> int:
     sampler = get_sampler_preset(args.sampler)
     predictions = {'copy_last': copy_last(clips, frames),
                    'vae_reconstruction': vae_reconstruction(reference, clips, frames)}
+    under_test = None
     for name, item in loaded:
         model = item.model.eval()
         if model.config.view_height != config.view_height or (
@@ -98,10 +107,16 @@ def run_quality(args: argparse.Namespace) -> int:
             history = HistoryConfig(mode=mode,
                                     indices=default_history_indices(model.config.num_history))
             label = f'{item.name if name == "model" else name}:{mode}'
+            under_test = under_test or label
             predictions[label] = imagine(model, clips, args.chunks, history, sampler,
                                          seed=args.seed, batch_size=args.batch_size,
                                          progress=not args.quiet)
-    results = score(predictions, clips)
+    results = score(predictions, clips, segment_frames=new_frames_per_chunk(reference))
+    results['comparison'] = paired_comparison(results['per_clip'], under_test, seed=args.seed)
+    if args.block_persistence:
+        results['block_persistence'] = persistence_table(
+            predictions, [clip.images[1:frames + 1] for clip in clips],
+            new_frames_per_chunk(reference), skip=('vae_reconstruction',))
     results.update(chunks=args.chunks, frames=frames, skipped_short=len(skipped),
                    sampler=args.sampler, seed=args.seed,
                    models={name: item.source for name, item in loaded},
@@ -111,6 +126,7 @@ def run_quality(args: argparse.Namespace) -> int:
     (out / 'quality.json').write_text(json.dumps(results, indent=2) + '\n')
     (out / 'quality.md').write_text(markdown_table(results, 'Prediction quality'))
     frame_strip(out / 'strip.png', clips[0], predictions)
+    horizon_plot(results, out / 'horizon.png')
     print(json.dumps({name: table['mean'] for name, table in results['methods'].items()},
                      indent=2))
     return 0

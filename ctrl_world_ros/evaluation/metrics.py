@@ -6,7 +6,7 @@ clip's first frame at some time: static background is easy to copy, so the movin
 region is where a world model earns its keep.
 """
 
-from typing import Dict, Optional
+from typing import Dict, List, Optional
 
 import torch
 from torchmetrics.functional.image import structural_similarity_index_measure
@@ -55,3 +55,26 @@ def clip_metrics(predicted: torch.Tensor, truth: torch.Tensor,
         result['psnr_moving'] = float(psnr(moving_mse))
         result['ssim_moving'] = float(((ssim_map * weight).sum(dim=(1, 2, 3)) / pixels).mean())
     return result
+
+
+def segment_psnr_moving(predicted: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor,
+                        segment_frames: int) -> List[float]:
+    """Return the moving-region PSNR (dB) of each run of ``segment_frames`` frames.
+
+    Args:
+        predicted: [T, 3, H, W] in [0, 1].
+        truth: [T, 3, H, W] in [0, 1].
+        mask: [H, W] moving pixels; must not be empty.
+        segment_frames: frames per segment (5 = one 1-s chunk); T must be a multiple.
+
+    """
+    frames = truth.shape[0]
+    if segment_frames < 1 or frames % segment_frames:
+        raise ValueError(f'{frames} frames do not split into segments of {segment_frames}')
+    if not bool(mask.any()):
+        raise ValueError('the moving mask is empty')
+    squared = (predicted.float().clamp(0.0, 1.0) - truth.float()) ** 2
+    weight = mask.float()[None, None]
+    per_frame = (squared * weight).sum(dim=(1, 2, 3)) / (weight.sum() * truth.shape[1])
+    segments = per_frame.reshape(frames // segment_frames, segment_frames).mean(dim=1)
+    return [float(value) for value in psnr(segments)]

@@ -19,7 +19,7 @@ import torch
 from tqdm import tqdm
 
 from ctrl_world_ros.data.episode_frames import read_episode
-from ctrl_world_ros.evaluation.metrics import clip_metrics, moving_mask
+from ctrl_world_ros.evaluation.metrics import clip_metrics, moving_mask, segment_psnr_moving
 from ctrl_world_ros.model.sampler import SamplerConfig
 from ctrl_world_ros.model.world_model import CtrlWorldModel
 from ctrl_world_ros.rollout.history import HistoryConfig, select_history
@@ -161,31 +161,53 @@ def vae_reconstruction(model: CtrlWorldModel, clips: Sequence[Clip], frames: int
 
 
 def score(predictions: Dict[str, np.ndarray], clips: Sequence[Clip],
-          views: Sequence[str] = VIEW_NAMES) -> Dict:
+          views: Sequence[str] = VIEW_NAMES, segment_frames: Optional[int] = None) -> Dict:
     """Return the metrics JSON: per method, per view and mean over views (see module doc).
 
     A method predicting fewer views (a single-view model) has None for the views it lacks
-    and its mean is over its own views.
+    and its mean is over its own views. ``per_clip`` holds every clip's value per method,
+    view and metric (None where a view is not predicted or a clip has no moving pixels in
+    it), in the order of ``clips``. With ``segment_frames`` (5 = one 1-s chunk),
+    ``horizon`` holds per method the moving-region PSNR of each segment, mean over clips
+    and views: how quality falls with the rollout's length.
     """
-    methods = {}
+    methods, per_clip, horizon = {}, {}, {}
     for name, predicted in predictions.items():
         frames = predicted.shape[1]
-        per_view: Dict[str, Dict[str, List[float]]] = {v: {m: [] for m in METRICS}
-                                                       for v in views}
+        per_view: Dict[str, Dict[str, List[Optional[float]]]] = {
+            v: {m: [] for m in METRICS} for v in views}
+        segments: List[List[float]] = []
         for clip, clip_prediction in zip(clips, predicted):
             truth = _to_float(clip.images[1:frames + 1])  # [T, V, 3, H, W]
             first = _to_float(clip.images[0])
             guess = _to_float(clip_prediction)
-            for view_index, view in enumerate(views[:guess.shape[1]]):
+            for view_index, view in enumerate(views):
+                if view_index >= guess.shape[1]:
+                    for metric in METRICS:
+                        per_view[view][metric].append(None)
+                    continue
                 mask = moving_mask(truth[:, view_index], first[view_index])
                 values = clip_metrics(guess[:, view_index], truth[:, view_index], mask)
-                for metric, value in values.items():
-                    per_view[view][metric].append(value)
-        table = {view: {metric: float(np.mean(values)) if values else None
-                        for metric, values in per_view[view].items()} for view in views}
-        table['mean'] = {metric: float(np.mean([table[v][metric] for v in views
-                                                if table[v][metric] is not None]))
+                for metric in METRICS:
+                    per_view[view][metric].append(values.get(metric))
+                if segment_frames is not None and 'psnr_moving' in values:
+                    segments.append(segment_psnr_moving(
+                        guess[:, view_index], truth[:, view_index], mask, segment_frames))
+        table = {view: {metric: _mean(values) for metric, values in per_view[view].items()}
+                 for view in views}
+        table['mean'] = {metric: _mean([table[v][metric] for v in views])
                          for metric in METRICS}
         methods[name] = table
-    return {'methods': methods, 'clips': len(clips),
-            'unavailable': dict(UNAVAILABLE)}
+        per_clip[name] = per_view
+        if segment_frames is not None:
+            horizon[name] = [float(value) for value in np.mean(segments, axis=0)]
+    results = {'methods': methods, 'clips': len(clips), 'unavailable': dict(UNAVAILABLE),
+               'per_clip': per_clip}
+    if segment_frames is not None:
+        results.update(horizon=horizon, horizon_segment_frames=segment_frames)
+    return results
+
+
+def _mean(values: Sequence[Optional[float]]) -> Optional[float]:
+    present = [value for value in values if value is not None]
+    return float(np.mean(present)) if present else None

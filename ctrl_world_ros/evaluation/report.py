@@ -1,4 +1,4 @@
-"""Reports of the quality evaluation: a markdown table and a PNG strip of frames."""
+"""Reports of the quality evaluation: markdown tables, a PNG strip of frames, a horizon plot."""
 
 from pathlib import Path
 from typing import Dict, Sequence
@@ -30,7 +30,61 @@ def markdown_table(results: Dict, title: str) -> str:
         lines.append(f'| {name} | ' + ' | '.join(cells) + ' |')
     lines += ['', 'Unavailable: ' + '; '.join(
         f'{name.upper()} ({why})' for name, why in results['unavailable'].items()) + '.']
+    comparison = results.get('comparison')
+    if comparison and comparison['vs']:
+        lines += ['', f'#### {comparison["reference"]} against each method, paired over clips',
+                  '', f'{_HEADERS[comparison["metric"]]}: the reference minus the method, '
+                  'mean over clips (and the views both predict), 95 % bootstrap interval, '
+                  'clips the reference wins. An interval containing 0 does not separate them.',
+                  '', '| method | difference (dB) | 95 % interval | reference wins |',
+                  '|---|---|---|---|']
+        for name, entry in comparison['vs'].items():
+            low, high = entry['ci95']
+            lines.append(f'| {name} | {entry["difference"]:+.2f} | [{low:+.2f}, {high:+.2f}] '
+                         f'| {entry["wins"]}/{entry["clips"]} |')
+    persistence = results.get('block_persistence')
+    if persistence:
+        lines += ['', '#### Block persistence', '',
+                  'Blocks of the recording that the prediction keeps in place at the end of '
+                  'each chunk (recall), and predicted blocks that are really there (precision).',
+                  '', '| method | recall | precision | recall, last chunk | blocks seen |',
+                  '|---|---|---|---|---|']
+        for name, entry in persistence.items():
+            lines.append(f'| {name} | {_cell(entry["recall"])} | {_cell(entry["precision"])} '
+                         f'| {_cell(entry["per_chunk"][-1])} | {entry["seen"]} |')
     return '\n'.join(lines) + '\n'
+
+
+def horizon_plot(results: Dict, path: Path) -> Path:
+    """Draw moving PSNR (and block persistence, if scored) per 1-s chunk (PNG); return path."""
+    import matplotlib
+    matplotlib.use('Agg')
+    from matplotlib import pyplot
+
+    persistence = results.get('block_persistence')
+    panels = [('horizon', 'PSNR moving region (dB), mean over views', results['horizon'])]
+    if persistence:
+        panels.append(('persistence', 'blocks kept in place (recall)',
+                       {name: entry['per_chunk'] for name, entry in persistence.items()}))
+    figure, all_axes = pyplot.subplots(1, len(panels), figsize=(6.0 * len(panels), 4.0),
+                                       dpi=120, squeeze=False)
+    for axes, (_, label, curves) in zip(all_axes[0], panels):
+        for name, values in curves.items():
+            times = np.arange(1, len(values) + 1)  # one chunk per second of the rollout
+            values = [np.nan if value is None else value for value in values]
+            axes.plot(times, values, marker='o', markersize=3, label=name,
+                      linestyle='--' if name in ('copy_last', 'vae_reconstruction') else '-')
+        axes.set_xlabel('rollout time (s)')
+        axes.set_ylabel(label)
+        axes.set_title(f'{results["clips"]} clips')
+        axes.legend(fontsize=7)
+        axes.grid(alpha=0.3)
+    figure.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path)
+    pyplot.close(figure)
+    return path
 
 
 def frame_strip(path: Path, clip: Clip, predictions: Dict[str, np.ndarray],
