@@ -56,6 +56,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     quality.add_argument('--max-clips', type=int, default=None, help='use at most N clips')
     quality.add_argument('--sampler', default='fast', choices=sorted(SAMPLER_PRESETS),
                          help='sampler preset')
+    quality.add_argument('--references-only', action='store_true',
+                         help='score only copy_last and the VAE reconstruction of --model '
+                              "(an autoencoder's ceiling; no rollouts)")
     quality.add_argument('--block-persistence', action='store_true',
                          help="also score how many of the simulator's blocks each model "
                               'keeps in place (ctrl_world_ros.evaluation.persistence)')
@@ -81,6 +84,8 @@ def run_quality(args: argparse.Namespace) -> int:
     """Run the quality evaluation; print the mean metrics as JSON."""
     if args.chunks < 1:
         raise ValueError(f'--chunks must be >= 1, got {args.chunks}')
+    if args.references_only and args.ablation:
+        raise ValueError('--references-only scores no world model: drop --ablation')
     loaded = [(name, load_world_model(spec)) for name, spec in _named_models(args)]
     reference = loaded[0][1].model
     config = reference.config
@@ -96,7 +101,7 @@ def run_quality(args: argparse.Namespace) -> int:
     predictions = {'copy_last': copy_last(clips, frames),
                    'vae_reconstruction': vae_reconstruction(reference, clips, frames)}
     under_test = None
-    for name, item in loaded:
+    for name, item in [] if args.references_only else loaded:
         model = item.model.eval()
         if model.config.view_height != config.view_height or (
                 model.config.view_width != config.view_width):
@@ -112,11 +117,13 @@ def run_quality(args: argparse.Namespace) -> int:
                                          seed=args.seed, batch_size=args.batch_size,
                                          progress=not args.quiet)
     results = score(predictions, clips, segment_frames=new_frames_per_chunk(reference))
-    results['comparison'] = paired_comparison(results['per_clip'], under_test, seed=args.seed)
+    if under_test is not None:
+        results['comparison'] = paired_comparison(results['per_clip'], under_test,
+                                                  seed=args.seed)
     if args.block_persistence:
         results['block_persistence'] = persistence_table(
             predictions, [clip.images[1:frames + 1] for clip in clips],
-            new_frames_per_chunk(reference), skip=('vae_reconstruction',))
+            new_frames_per_chunk(reference))
     results.update(chunks=args.chunks, frames=frames, skipped_short=len(skipped),
                    sampler=args.sampler, seed=args.seed,
                    models={name: item.source for name, item in loaded},

@@ -9,7 +9,9 @@ fine-tunes the official-size model (imported with ``ctrl-world model import-offi
 with the reference's optimiser settings. ``tiny`` exercises every stage in seconds
 (tests, smoke runs). The ``ablation_*`` recipes train the paper's ablations of
 ``default`` with its data and budget and its VAE (``--vae-from``): no memory (the
-current frame only), one pose token per chunk, a single view.
+current frame only), one pose token per chunk, a single view. ``default_detail_vae`` is
+``default`` with a detail-weighted autoencoder loss (``VAETrainConfig.detail_weight``), so
+that the simulator's 2-3-pixel blocks survive the autoencoder.
 """
 
 from dataclasses import dataclass, field
@@ -49,12 +51,17 @@ def _default_train(**changes) -> TrainConfig:
     return TrainConfig(**{**settings, **changes})
 
 
-def _default() -> Recipe:
+def _default(name: str = 'default', **vae_changes) -> Recipe:
     return Recipe(
-        name='default', model_config='default',
+        name=name, model_config='default',
         dataset=DatasetConfig(episodes=1200, seed=0),
-        vae=VAETrainConfig(steps=1500, batch_size=32, learning_rate=1e-3),
+        vae=VAETrainConfig(**{'steps': 1500, 'batch_size': 32, 'learning_rate': 1e-3,
+                              **vae_changes}),
         train=_default_train())
+
+
+def _default_detail_vae() -> Recipe:
+    return _default('default_detail_vae', detail_weight=4.0)
 
 
 def _ablation(name: str, model_config: str, **train_changes) -> Callable[[], Recipe]:
@@ -84,6 +91,7 @@ def _tiny() -> Recipe:
 
 RECIPES: Mapping[str, Callable[[], Recipe]] = MappingProxyType({
     'default': _default,
+    'default_detail_vae': _default_detail_vae,
     'svd_finetune': _svd_finetune,
     'tiny': _tiny,
     'ablation_no_memory': _ablation('ablation_no_memory', 'default_no_memory',

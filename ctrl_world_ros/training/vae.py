@@ -2,7 +2,11 @@
 
 The small configs use a plain KL autoencoder (``VAEConfig.kind == 'kl'``) that is trained
 here, per view, on the frame cache: loss = L1 + MSE of the reconstruction of the
-posterior sample + ``kl_weight`` * KL. Afterwards the latent scaling factor is set to
+posterior sample + ``kl_weight`` * KL. With ``detail_weight`` > 0 both reconstruction
+terms weight each pixel by ``1 + detail_weight * d / mean(d)``, where ``d`` is how far the
+pixel is from its 5x5 neighbourhood's mean (largest over channels; :func:`detail_weights`):
+small objects (a simulator block is 2-3 pixels at 64x96) and edges then count for more
+than the flat table a plain mean is dominated by. Afterwards the latent scaling factor is set to
 1 / std of the posterior means, so the diffusion model sees unit-variance latents (the
 EDM preconditioning assumes ``sigma_data = 1``). The SVD VAE is never retrained here.
 """
@@ -33,6 +37,8 @@ class VAETrainConfig:
         grad_clip: gradient norm clip.
         seed: sampling and initialisation seed.
         scale_samples: images used to measure the latent scaling factor.
+        detail_weight: extra weight of detailed pixels in the reconstruction loss (0: a
+            plain mean; see the module doc).
 
     """
 
@@ -45,6 +51,7 @@ class VAETrainConfig:
     grad_clip: float = 1.0
     seed: int = 0
     scale_samples: int = 2048
+    detail_weight: float = 0.0
 
     def __post_init__(self) -> None:
         """Validate the fields."""
@@ -54,7 +61,7 @@ class VAETrainConfig:
         for name in ('learning_rate', 'grad_clip'):
             if not getattr(self, name) > 0:
                 raise ValueError(f'{name} must be > 0, got {getattr(self, name)!r}')
-        for name in ('warmup_steps', 'weight_decay', 'kl_weight'):
+        for name in ('warmup_steps', 'weight_decay', 'kl_weight', 'detail_weight'):
             if getattr(self, name) < 0:
                 raise ValueError(f'{name} must be >= 0, got {getattr(self, name)!r}')
 
@@ -72,6 +79,19 @@ def learning_rate_at(step: int, peak: float, warmup: int, total: int,
         return peak * (step + 1) / warmup
     progress = min(max((step - warmup) / max(total - warmup, 1), 0.0), 1.0)
     return peak * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * progress)))
+
+
+def detail_weights(images: torch.Tensor, detail_weight: float) -> torch.Tensor:
+    """Return per-pixel loss weights [B, 1, H, W] of images [B, 3, H, W] (see module doc).
+
+    The weights of an image with any detail average to 1 + ``detail_weight`` (the loss
+    scale does not depend on how detailed it is); a flat image weighs 1 everywhere.
+    """
+    blurred = torch.nn.functional.avg_pool2d(images, 5, stride=1, padding=2,
+                                             count_include_pad=False)
+    detail = (images - blurred).abs().amax(dim=1, keepdim=True)  # [B, 1, H, W]
+    detail = detail / detail.mean(dim=(2, 3), keepdim=True).clamp_min(1e-6)
+    return 1.0 + detail_weight * detail
 
 
 def _sample_views(frames: FrameCache, rows: np.ndarray, rng: np.random.Generator,
@@ -114,10 +134,16 @@ def train_vae(model: CtrlWorldModel, frames: FrameCache, config: VAETrainConfig,
         images = _sample_views(frames, rows, rng, config.batch_size).to(model.device)
         posterior = vae.encode(images).latent_dist
         reconstruction = vae.decode(posterior.sample()).sample
-        l1 = (reconstruction - images).abs().mean()
-        mse = ((reconstruction - images) ** 2).mean()
+        error = reconstruction - images
+        mse = (error ** 2).mean()
+        if config.detail_weight:
+            weights = detail_weights(images, config.detail_weight)
+            loss = ((error.abs() + error ** 2) * weights).mean() / weights.mean()
+        else:
+            loss = error.abs().mean() + mse
+        l1 = error.abs().mean()
         kl = posterior.kl().mean()
-        loss = l1 + mse + config.kl_weight * kl
+        loss = loss + config.kl_weight * kl
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(vae.parameters(), config.grad_clip)

@@ -125,13 +125,23 @@ def test_evaluate_quality_cli_writes_the_reports(sim_dataset, tmp_path, capsys):
     assert all(len(values) == 2 for values in results['horizon'].values())
     assert len(results['per_clip']['tiny:pose']['wrist']['ssim']) == results['clips']
     persistence = results['block_persistence']
-    assert set(persistence) == {'copy_last', 'tiny:stride', 'tiny:pose'}
+    assert set(persistence) == {'copy_last', 'vae_reconstruction', 'tiny:stride', 'tiny:pose'}
     assert len(persistence['tiny:pose']['per_chunk']) == 2 and persistence['copy_last']['seen']
     assert '#### Block persistence' in report
     capsys.readouterr()
     assert main(['evaluate', 'quality', '--episodes', str(sim_dataset), '--model', 'tiny',
                  '--chunks', '500', '--out', str(out), '--quiet']) == 2
     assert 'no episode has' in capsys.readouterr().err
+    assert main(['evaluate', 'quality', '--episodes', str(sim_dataset), '--model', 'tiny',
+                 '--references-only', '--ablation', 'x=tiny', '--out', str(out)]) == 2
+    assert '--references-only' in capsys.readouterr().err
+    assert main(['evaluate', 'quality', '--episodes', str(sim_dataset), '--model', 'tiny',
+                 '--chunks', '2', '--out', str(out), '--quiet', '--references-only',
+                 '--block-persistence']) == 0
+    references = json.loads((out / 'quality.json').read_text())
+    assert set(references['methods']) == {'copy_last', 'vae_reconstruction'}
+    assert 'comparison' not in references and set(references['block_persistence']) == {
+        'copy_last', 'vae_reconstruction'}
 
 
 def test_a_single_view_model_is_scored_on_its_view(sim_dataset):

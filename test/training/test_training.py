@@ -20,7 +20,7 @@ from ctrl_world_ros.training.recipes import get_recipe
 from ctrl_world_ros.training.trainer import (
     latest_checkpoint, STATE_FILE, train_world_model, TrainConfig, WindowSampler)
 from ctrl_world_ros.training.vae import (
-    learning_rate_at, measure_scaling_factor, train_vae, VAETrainConfig)
+    detail_weights, learning_rate_at, measure_scaling_factor, train_vae, VAETrainConfig)
 
 TINY_TRAIN = {'batch_size': 2, 'warmup_steps': 2, 'checkpoint_every': 4,
               'validate_every': 4, 'log_every': 1, 'history_indices': (0, -1)}
@@ -51,6 +51,25 @@ def test_vae_training_improves_reconstruction_and_sets_the_scale(tiny_frames):
     rows = np.arange(tiny_frames.frames.shape[0])
     spread = measure_scaling_factor(trained, tiny_frames, rows, np.random.default_rng(1), 64)
     assert spread == pytest.approx(scale, rel=0.3)  # scaled latents have std ~1
+
+
+def test_detail_weighted_vae_loss_favours_small_objects(tiny_frames):
+    images = torch.zeros(2, 3, 16, 24)
+    images[0, 1, 8, 12] = 1.0  # one bright pixel: a far-away block
+    weights = detail_weights(images, 4.0)
+    assert weights.shape == (2, 1, 16, 24)
+    assert float(weights[0].mean()) == pytest.approx(5.0, rel=1e-4)
+    assert int(weights[0, 0].argmax()) == 8 * 24 + 12 and float(weights[0].min()) == 1.0
+    assert torch.all(weights[1] == 1.0)  # a flat image is weighed uniformly
+    model = _model()
+    before = _reconstruction_mse(model, tiny_frames)
+    trained = train_vae(model, tiny_frames, VAETrainConfig(steps=60, batch_size=8,
+                                                           scale_samples=64,
+                                                           detail_weight=4.0),
+                        progress=False)
+    assert _reconstruction_mse(trained, tiny_frames) < 0.5 * before
+    with pytest.raises(ValueError, match='detail_weight'):
+        VAETrainConfig(detail_weight=-1.0)
 
 
 def test_latent_cache_round_trip_and_vae_check(tiny_frames, tmp_path):
