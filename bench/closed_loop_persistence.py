@@ -1,4 +1,4 @@
-"""Benchmark: do the blocks survive a closed-loop rollout (world model vs simulator)?
+"""Benchmark: whether the blocks survive a closed-loop rollout (world model vs simulator).
 
 Reads recorded episodes (the MCAPs that ``ctrl-world improve run`` or ``ctrl-world evaluate
 policies`` write, imagined or simulated) and, per second of each episode, counts the

@@ -1,4 +1,4 @@
-"""Block persistence of predicted video: do the simulator's blocks stay in the picture?
+"""Block persistence of predicted video: whether the simulator's blocks stay in the picture.
 
 PSNR rewards a blurred scene over a sharp one in the wrong place; a policy loop needs the
 objects themselves. At the last frame of every chunk, each block colour segmented in the
