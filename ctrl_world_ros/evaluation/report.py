@@ -68,11 +68,14 @@ def horizon_plot(results: Dict, path: Path) -> Path:
                        {name: entry['per_chunk'] for name, entry in persistence.items()}))
     figure, all_axes = pyplot.subplots(1, len(panels), figsize=(6.0 * len(panels), 4.0),
                                        dpi=120, squeeze=False)
+    colours = pyplot.get_cmap('tab10')
+    colour_of = {name: colours(index % 10) for index, name in enumerate(results['methods'])}
     for axes, (_, label, curves) in zip(all_axes[0], panels):
         for name, values in curves.items():
             times = np.arange(1, len(values) + 1)  # one chunk per second of the rollout
             values = [np.nan if value is None else value for value in values]
             axes.plot(times, values, marker='o', markersize=3, label=name,
+                      color=colour_of.get(name),
                       linestyle='--' if name in ('copy_last', 'vae_reconstruction') else '-')
         axes.set_xlabel('rollout time (s)')
         axes.set_ylabel(label)
