@@ -294,6 +294,19 @@ def _episode_states(listener: Listener, mark: Dict[str, int]) -> List[JointState
             if stamp_to_ns(state.header.stamp) >= start]
 
 
+def _wait_for_episode_states(listener: Listener, mark: Dict[str, int],
+                             count: int) -> List[JointState]:
+    """Wait until the listener holds ``count`` states of the episode; return them all.
+
+    The client's status can overtake the robot's last states on their way to the listener
+    (two topics, two deliveries), so a count is read only once it is reached.
+    """
+    listener.wait_until(lambda: len(_episode_states(listener, mark)) >= count,
+                        lambda: f'{count} joint states of the episode; '
+                                f'got {len(_episode_states(listener, mark))}')
+    return _episode_states(listener, mark)
+
+
 def _recorded_chunks(client_log: str) -> List:
     """Return the /droid/action_chunk messages of the simulator episode the client reset."""
     path = re.search(r'reset: episode \d+ .*recording to (\S+\.mcap)', client_log).group(1)
@@ -342,7 +355,7 @@ def test_chunk_mode_drives_the_simulator_to_the_target_then_stops(sim):
         assert status['last_inference_ms'] >= 0 and status['mean_inference_ms'] >= 0
         instruction = sim.listener.since(mark, '/droid/instruction')[-1].data
         assert status['instruction'] == instruction and instruction  # the sim's, of the reset
-        states = _episode_states(sim.listener, mark)
+        states = _wait_for_episode_states(sim.listener, mark, 61)
         time.sleep(1.0)  # the budget is spent: nothing more is sent, the robot stays still
         assert len(_episode_states(sim.listener, mark)) == len(states) == 61
         stamps = np.array([stamp_to_ns(state.header.stamp) for state in states])
@@ -382,9 +395,7 @@ def test_stream_mode_sends_one_action_per_tick_at_15_hz(sim):
         # the first batch's 15 states come in one burst, where a robot that moved once per
         # received action would spread them over 14 ticks (0.93 s). On a loaded machine
         # that batch can land after the 30th action.
-        sim.listener.wait_until(lambda: len(_episode_states(sim.listener, mark)) >= 16,
-                                lambda: 'the first executed batch of 15 actions')
-        states = _episode_states(sim.listener, mark)
+        states = _wait_for_episode_states(sim.listener, mark, 16)  # the first batch
         first = next(i for i, state in enumerate(sim.listener.since(mark, '/joint_states'))
                      if state is states[0])  # step 0 of the episode
         state_arrivals = sim.listener.wall_times['/joint_states'][mark['/joint_states']:]
@@ -428,10 +439,14 @@ def test_a_python_policy_sees_calibrated_views_and_its_failure_stops_the_client(
     assert 'raise RuntimeError(FAILURE)' in output  # the policy's traceback is logged
     # Step 0 and the one chunk before the failure, nothing after it.
     start = round(float(re.search(r'episode started at ([0-9.]+) s', output).group(1)) * 1e9)
-    time.sleep(1.0)
-    states = [state for state in sim.listener.since(mark, '/joint_states')
-              if stamp_to_ns(state.header.stamp) >= start - 1000]
-    assert len(states) == 16
+
+    def states() -> List[JointState]:
+        return [state for state in sim.listener.since(mark, '/joint_states')
+                if stamp_to_ns(state.header.stamp) >= start - 1000]
+
+    sim.listener.wait_until(lambda: len(states()) >= 16, lambda: f'16 states; got {states()}')
+    time.sleep(1.0)  # and no more come
+    assert len(states()) == 16
 
 
 @pytest.mark.ros
@@ -448,6 +463,8 @@ def test_the_same_client_drives_the_world_model_by_remapping_only(ros_env, tmp_p
         client = _client(ros_env, tmp_path / 'client.log', CLIENT)  # its default names
         try:
             status = listener.wait_for_status(mark, 'done')
+            states = _wait_for_episode_states(listener, mark, 61)
+            time.sleep(0.5)  # and no more come
             states = _episode_states(listener, mark)
         finally:
             _stop(client)
@@ -467,6 +484,8 @@ def test_the_same_client_drives_the_world_model_by_remapping_only(ros_env, tmp_p
             'instruction': 'stack the cups', 'publish_instruction': True})
         try:
             status = listener.wait_for_status(mark, 'done')
+            _wait_for_episode_states(listener, mark, 16)
+            time.sleep(0.5)  # and no more come
             held = _episode_states(listener, mark)
         finally:
             _stop(holder)
