@@ -28,7 +28,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     parser.add_argument('--out', required=True, metavar='DIR',
                         help='run folder (an existing one is resumed)')
     parser.add_argument('--init', default=None, metavar='CHECKPOINT',
-                        help='start from this checkpoint folder (fine-tuning)')
+                        help='start from this checkpoint folder (fine-tuning; its VAE is kept)')
     parser.add_argument('--vae-from', default=None, metavar='CHECKPOINT',
                         help='reuse the VAE of this checkpoint folder (the ablation recipes: '
                              'RUN/vae of a default run)')

@@ -58,7 +58,12 @@ def initial_model(recipe: Recipe, init: Optional[Path],
 def prepare_model(recipe: Recipe, data: Sequence, out: Path, init: Optional[Path] = None,
                   workers: int = 1, progress: bool = True,
                   vae_from: Optional[Path] = None) -> Path:
-    """Run the cache and VAE stages; return the path of the latent cache."""
+    """Run the cache and VAE stages; return the path of the latent cache.
+
+    The VAE stage trains the recipe's autoencoder from scratch, except when fine-tuning
+    (``init``): then the initial checkpoint's VAE is kept as it is, so its latents (and
+    the diffusion model trained on them) stay valid.
+    """
     frames_folder = out / 'frames'
     vae_folder = out / 'vae'
     latents_path = out / 'latents.safetensors'
@@ -74,7 +79,7 @@ def prepare_model(recipe: Recipe, data: Sequence, out: Path, init: Optional[Path
         frames = build_frame_cache(episodes, frames_folder, config.view_height,
                                    config.view_width, workers=workers, progress=progress)
     if not vae_folder.is_dir():
-        if recipe.vae is not None:
+        if recipe.vae is not None and init is None:  # a fine-tune keeps its VAE
             log_path = out / 'vae_metrics.jsonl'
             with open(log_path, 'a') as stream:
                 def log(record):
@@ -103,7 +108,8 @@ def run_recipe(recipe: Recipe, data: Sequence, out, device: str = 'cpu',
         data: MCAP episodes, DROID annotation files, or folders of them.
         out: the run folder (created; an existing one is resumed).
         device: torch device of the training.
-        init: start from this checkpoint folder instead of random weights (fine-tuning).
+        init: start from this checkpoint folder instead of random weights (fine-tuning;
+            its VAE is kept, not trained again).
         steps: override the recipe's diffusion steps.
         workers: processes reading episodes for the frame cache.
         progress: show progress bars.

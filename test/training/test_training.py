@@ -208,6 +208,17 @@ def test_train_cli_tiny_recipe_and_errors(sim_dataset, tmp_path, capsys):
                  '--init', str(tmp_path / 'missing'), '--quiet']) == 2
     assert 'no checkpoint folder' in capsys.readouterr().err
 
+    # Fine-tuning keeps the initial checkpoint's VAE (its latents stay valid) and trains on.
+    tuned = tmp_path / 'tuned'
+    assert main(['train', '--recipe', 'tiny', '--data', str(sim_dataset), '--out', str(tuned),
+                 '--init', final, '--steps', '2', '--quiet']) == 0
+    assert not (tuned / 'vae_metrics.jsonl').exists()
+    start, end = load_checkpoint(final), load_checkpoint(tuned / 'diffusion' / 'final')
+    for name, tensor in start.vae.state_dict().items():
+        torch.testing.assert_close(end.vae.state_dict()[name], tensor)
+    assert any(not torch.equal(tensor, end.unet.state_dict()[name])
+               for name, tensor in start.unet.state_dict().items())
+
 
 def test_torchrun_two_cpu_processes_gloo(sim_dataset, tmp_path):
     out = tmp_path / 'ddp'
