@@ -46,6 +46,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     quality.add_argument('--model', default='default',
                          help='the model under test: checkpoint folder or config name '
                               '(default: the shipped default model)')
+    quality.add_argument('--name', default=None,
+                         help='label of the model under test in the reports (default: its '
+                              'config name, e.g. default)')
     quality.add_argument('--ablation', action='append', default=[], metavar='NAME=MODEL',
                          help='a further model to score the same way (repeatable)')
     quality.add_argument('--history-modes', nargs='+', default=list(HISTORY_MODES),
@@ -71,12 +74,19 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 
 def _named_models(args: argparse.Namespace):
-    models = [('model', args.model)]
+    """Return [(name, spec)]: the model under test first (name 'model' unless --name)."""
+    models = [(args.name or 'model', args.model)]
     for item in args.ablation:
         name, sep, spec = item.partition('=')
         if not sep or not name or not spec:
             raise ValueError(f'--ablation must be NAME=MODEL, got {item!r}')
         models.append((name, spec))
+    names = [name for name, _ in models]
+    for name in names:
+        if name in ('copy_last', 'vae_reconstruction') or ':' in name:
+            raise ValueError(f"model name {name!r} is taken by a baseline or holds ':'")
+        if names.count(name) > 1:
+            raise ValueError(f'two models are named {name!r}: names must be unique')
     return models
 
 
@@ -111,7 +121,8 @@ def run_quality(args: argparse.Namespace) -> int:
         for mode in args.history_modes:
             history = HistoryConfig(mode=mode,
                                     indices=default_history_indices(model.config.num_history))
-            label = f'{item.name if name == "model" else name}:{mode}'
+            own = item.name if name == 'model' and not args.name else name
+            label = f'{own}:{mode}'
             under_test = under_test or label
             predictions[label] = imagine(model, clips, args.chunks, history, sampler,
                                          seed=args.seed, batch_size=args.batch_size,

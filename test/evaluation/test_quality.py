@@ -135,6 +135,18 @@ def test_evaluate_quality_cli_writes_the_reports(sim_dataset, tmp_path, capsys):
     assert main(['evaluate', 'quality', '--episodes', str(sim_dataset), '--model', 'tiny',
                  '--references-only', '--ablation', 'x=tiny', '--out', str(out)]) == 2
     assert '--references-only' in capsys.readouterr().err
+    for naming in (['--name', 'x', '--ablation', 'x=tiny'], ['--ablation', 'copy_last=tiny'],
+                   ['--name', 'a:b']):
+        assert main(['evaluate', 'quality', '--episodes', str(sim_dataset), '--model', 'tiny',
+                     '--out', str(out), *naming]) == 2
+        error = capsys.readouterr().err
+        assert 'model name' in error or 'must be unique' in error, error
+    assert main(['evaluate', 'quality', '--episodes', str(sim_dataset), '--model', 'tiny',
+                 '--name', 'mine', '--chunks', '1', '--max-clips', '1', '--history-modes',
+                 'stride', '--out', str(tmp_path / 'named'), '--quiet']) == 0
+    named = json.loads((tmp_path / 'named' / 'quality.json').read_text())
+    assert 'mine:stride' in named['methods'] and set(named['models']) == {'mine'}
+    assert named['comparison']['reference'] == 'mine:stride'
     assert main(['evaluate', 'quality', '--episodes', str(sim_dataset), '--model', 'tiny',
                  '--chunks', '2', '--out', str(out), '--quiet', '--references-only',
                  '--block-persistence']) == 0
