@@ -463,7 +463,7 @@ def test_the_same_client_drives_the_world_model_by_remapping_only(ros_env, tmp_p
         client = _client(ros_env, tmp_path / 'client.log', CLIENT)  # its default names
         try:
             status = listener.wait_for_status(mark, 'done')
-            states = _wait_for_episode_states(listener, mark, 61)
+            _wait_for_episode_states(listener, mark, 61)
             time.sleep(0.5)  # and no more come
             states = _episode_states(listener, mark)
         finally:
