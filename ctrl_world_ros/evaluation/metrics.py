@@ -43,31 +43,21 @@ def clip_metrics(predicted: torch.Tensor, truth: torch.Tensor,
     """
     predicted = predicted.float().clamp(0.0, 1.0)
     truth = truth.float()
+    squared = (predicted - truth) ** 2  # [T, 3, H, W]
     _, ssim_map = structural_similarity_index_measure(
         predicted, truth, data_range=1.0, reduction='none', return_full_image=True)
-    result = {'psnr': float(psnr(((predicted - truth) ** 2).mean())),
+    result = {'psnr': float(psnr(squared.mean())),
               'ssim': float(ssim_map.mean(dim=(1, 2, 3)).mean())}
     if mask is not None and bool(mask.any()):
-        weight = mask.float()[None, None]
-        pixels = weight.sum() * truth.shape[1]
-        result['psnr_moving'] = float(psnr(_masked_mse_per_frame(predicted, truth, mask).mean()))
-        result['ssim_moving'] = float(((ssim_map * weight).sum(dim=(1, 2, 3)) / pixels).mean())
+        result['psnr_moving'] = float(psnr(_masked_mean_per_frame(squared, mask).mean()))
+        result['ssim_moving'] = float(_masked_mean_per_frame(ssim_map, mask).mean())
     return result
 
 
-def _masked_mse_per_frame(predicted: torch.Tensor, truth: torch.Tensor,
-                          mask: torch.Tensor) -> torch.Tensor:
-    """Return the [T] mean squared error over the masked pixels of each frame.
-
-    Args:
-        predicted: [T, 3, H, W] in [0, 1] (clamped here).
-        truth: [T, 3, H, W] in [0, 1].
-        mask: [H, W] pixels to average over; not empty.
-
-    """
-    squared = (predicted.float().clamp(0.0, 1.0) - truth.float()) ** 2
+def _masked_mean_per_frame(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Return the [T] mean of per-pixel ``values`` [T, C, H, W] over the ``mask`` [H, W]."""
     weight = mask.float()[None, None]
-    return (squared * weight).sum(dim=(1, 2, 3)) / (weight.sum() * truth.shape[1])
+    return (values * weight).sum(dim=(1, 2, 3)) / (weight.sum() * values.shape[1])
 
 
 def segment_psnr_moving(predicted: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor,
@@ -86,6 +76,7 @@ def segment_psnr_moving(predicted: torch.Tensor, truth: torch.Tensor, mask: torc
         raise ValueError(f'{frames} frames do not split into segments of {segment_frames}')
     if not bool(mask.any()):
         raise ValueError('the moving mask is empty')
-    per_frame = _masked_mse_per_frame(predicted, truth, mask)
+    squared = (predicted.float().clamp(0.0, 1.0) - truth.float()) ** 2
+    per_frame = _masked_mean_per_frame(squared, mask)
     segments = per_frame.reshape(frames // segment_frames, segment_frames).mean(dim=1)
     return [float(value) for value in psnr(segments)]
