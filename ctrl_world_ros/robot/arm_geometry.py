@@ -178,6 +178,42 @@ class ArmRenderer:
                 scratch[...] = 0
         return bits
 
+    def link_points(self, index: int) -> np.ndarray:
+        """Return sample points [N, 3] of bit ``index``'s capsules in its link frame, m.
+
+        Each capsule's end points and the points a radius away from them along the link
+        frame's axes: enough to fit how the link's image moves (:meth:`link_motion`).
+        """
+        points = []
+        for capsule in self._by_link[index]:
+            for end in (capsule.start, capsule.end):
+                end = np.asarray(end, np.float64)
+                points.append(end)
+                for axis in np.eye(3):
+                    points.extend((end + capsule.radius * axis, end - capsule.radius * axis))
+        return np.array(points)
+
+    def link_motion(self, index: int, before: np.ndarray, after: np.ndarray,
+                    camera_before: CameraCalibration,
+                    camera_after: CameraCalibration) -> np.ndarray:
+        """Return A [2, 3]: the affine map from bit ``index``'s pixels after a move to before.
+
+        ``before`` and ``after`` are the link's poses [4, 4]; the map is the least-squares
+        fit over :meth:`link_points` projected at both poses (the link's image motion,
+        inverted, for sampling the earlier image at the later pixels). Links behind a
+        camera give the identity.
+        """
+        local = self.link_points(index)
+        uv_before, depth_before = project_points(
+            camera_before, local @ before[:3, :3].T + before[:3, 3])
+        uv_after, depth_after = project_points(
+            camera_after, local @ after[:3, :3].T + after[:3, 3])
+        if np.any(depth_before <= 0.02) or np.any(depth_after <= 0.02):
+            return np.eye(2, 3)
+        design = np.concatenate([uv_after, np.ones((len(uv_after), 1))], axis=1)
+        solution, *_ = np.linalg.lstsq(design, uv_before, rcond=None)
+        return solution.T
+
     def moved_bits(self, before: np.ndarray, after: np.ndarray, gripper_before: float,
                    gripper_after: float, tolerance: float = 5e-4) -> int:
         """Return the bits of the links that move between two poses [L, 4, 4].

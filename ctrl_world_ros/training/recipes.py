@@ -85,7 +85,7 @@ def _composite(name: str = 'default',
     def build() -> CompositeRecipe:
         return CompositeRecipe(name=name, model_config=model_config,
                                datasets=COMPOSITE_DATASETS,
-                               train=CompositeTrainConfig(steps=1000))
+                               train=CompositeTrainConfig(steps=2000))
     return build
 
 
@@ -149,6 +149,8 @@ RECIPES: Mapping[str, Callable[[], AnyRecipe]] = MappingProxyType({
                                                'default_no_memory_candidate'),
     'ablation_no_carried': _composite('ablation_no_carried', 'default_no_carried'),
     'ablation_no_arm_masks': _composite('ablation_no_arm_masks', 'default_no_arm_masks'),
+    'ablation_no_arm_warp': _composite('ablation_no_arm_warp', 'default_no_arm_warp'),
+    'ablation_no_inpainting': _composite('ablation_no_inpainting', 'default_no_inpainting'),
     'latent_default': _default,
     'latent_default_detail_vae': _default_detail_vae,
     'svd_finetune': _svd_finetune,

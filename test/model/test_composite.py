@@ -174,3 +174,56 @@ def test_reset_pose_masks_cover_the_flange_pixel(start):
         if 0 <= u < bits.shape[1] and 0 <= v < bits.shape[0]:
             assert bits[v, u] != 0
         assert 0.0 < (bits > 0).mean() < 0.7
+
+
+def test_a_config_written_before_the_arm_candidate_loads_without_it(tiny):
+    data = tiny.config.to_dict()
+    del data['use_arm_warp'], data['inpaint_memory']
+    legacy = CompositeConfig.from_dict(data)
+    assert not legacy.use_arm_warp and not legacy.inpaint_memory
+    assert legacy.candidates == ('static', 'carried', 'memory', 'generated')
+    assert tiny.config.candidates[-1] == 'arm'
+    old = CompositeWorldModel(legacy)
+    assert old.network.stem.in_channels == tiny.network.stem.in_channels - 4
+
+
+def test_the_arm_candidate_takes_a_moving_link_from_where_it_is_now(start):
+    renderer = ArmRenderer()
+    moved = start.joint_position + np.array([0.25, 0.15, 0.0, 0.0, 0.0, 0.0, 0.0])
+    poses = renderer.link_poses(np.stack([start.joint_position, moved]))
+    flange = renderer.flange_index
+    cameras = start.calibration.at(poses[0][flange])
+    for view in range(2):
+        motion = renderer.link_motion(flange, poses[0][flange], poses[1][flange],
+                                      cameras[view], cameras[view])
+        now = renderer.tcp_pixel(poses[0][flange], cameras[view])
+        after = renderer.tcp_pixel(poses[1][flange], cameras[view])
+        assert np.linalg.norm(after - now) > 1.0  # the hand moved in the image
+        assert np.linalg.norm(motion[:, :2] @ after + motion[:, 2] - now) < 0.5
+    config = get_composite_config('composite_tiny')
+    builder = GeometryBuilder(renderer, config.view_height, config.view_width, 3)
+    geometry = builder.build(poses[0], poses[1:], start.gripper_position,
+                             np.array([start.gripper_position]), start.calibration)
+    valid = geometry.arm_valid[0, :2] > 0
+    assert valid.any() and np.all(geometry.arm_future[0, :2][valid] > 0)
+    assert not geometry.arm_valid[0, 2].any()  # the wrist camera does not see the arm
+
+
+def test_memory_the_arm_always_hid_is_inpainted_from_its_surroundings(tiny, start):
+    moved = start.joint_position + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    builder = GeometryBuilder(ArmRenderer(), tiny.config.view_height, tiny.config.view_width,
+                              3)
+    poses = builder.renderer.link_poses(np.stack([start.joint_position, moved]))
+    geometry = builder.build(poses[0], poses[1:], start.gripper_position,
+                             np.array([start.gripper_position]), start.calibration)
+    seen = ~geometry.occupied
+    assert not seen[:2].all()
+    memory = np.full_like(start.images, 90)
+    pose = np.zeros((1, 2, 7))
+    inputs = tiny.prepare(start.images[None], [geometry], memory[None], seen[None],
+                          pose[:, 0], pose[:, 1:])
+    assert float(inputs.memory_offered.min()) == 1.0
+    assert float(inputs.memory_valid.mean()) < 1.0
+    pixels = unstack_views(inputs.memory[0], 3)
+    assert np.all(np.abs(pixels[~seen].astype(int) - 90) <= 6)  # Telea is within a few levels
+    assert np.abs(start.images[~seen].astype(int) - 90).mean() > 10  # not the current frame

@@ -11,7 +11,11 @@ KIND = 'composite'
 """``kind`` field of a compositing model's config.json (the latent models have none)."""
 
 CANDIDATES = ('static', 'carried', 'memory', 'generated')
-"""The per-pixel candidates the model composites, in logit order."""
+"""The per-pixel candidates every compositing model has, in logit order."""
+ARM_CANDIDATE = 'arm'
+"""The fifth candidate (``use_arm_warp``): the current arm moved link by link."""
+_LEGACY = types.MappingProxyType({'use_arm_warp': False, 'inpaint_memory': False})
+"""Values of fields added later, for config.json files written before them."""
 
 
 def _fail(field: str, value: Any, expected: str) -> None:
@@ -46,6 +50,11 @@ class CompositeConfig:
         use_carried: offer the moved-with-the-gripper candidate.
         use_masks: render the arm from FK and calibration (masks, change gate, warps);
             False runs as if no episode had a calibration (the ablation).
+        use_arm_warp: offer the ``arm`` candidate: each moving link's pixels taken from
+            where that link is in the current frame (per-link affine image motion).
+        inpaint_memory: where the background memory has never seen a pixel (behind the
+            arm since the first frame), offer the current frame inpainted there (OpenCV
+            Telea) instead of nothing.
         pose_low: lower bound of the pose normalisation (xyz m, euler rad, gripper).
         pose_high: upper bound of the pose normalisation.
 
@@ -72,6 +81,8 @@ class CompositeConfig:
     use_memory: bool = True
     use_carried: bool = True
     use_masks: bool = True
+    use_arm_warp: bool = True
+    inpaint_memory: bool = True
     pose_low: Tuple[float, ...] = (0.2, -0.6, -0.05, -math.pi, -math.pi, -math.pi, 0.0)
     pose_high: Tuple[float, ...] = (0.9, 0.6, 0.8, math.pi, math.pi, math.pi, 1.0)
 
@@ -106,7 +117,8 @@ class CompositeConfig:
         if isinstance(self.change_dilation, bool) or not isinstance(
                 self.change_dilation, int) or not 0 <= self.change_dilation <= 16:
             _fail('change_dilation', self.change_dilation, 'an int in [0, 16]')
-        for name in ('use_memory', 'use_carried', 'use_masks'):
+        for name in ('use_memory', 'use_carried', 'use_masks', 'use_arm_warp',
+                     'inpaint_memory'):
             if not isinstance(getattr(self, name), bool):
                 _fail(name, getattr(self, name), 'a bool')
         if len(self.pose_low) != 7 or len(self.pose_high) != 7 or not all(
@@ -117,6 +129,11 @@ class CompositeConfig:
     def stacked_height(self) -> int:
         """Return the height of the stacked views, pixels."""
         return self.num_views * self.view_height
+
+    @property
+    def candidates(self) -> Tuple[str, ...]:
+        """Return the candidates of this model, in logit order."""
+        return CANDIDATES + ((ARM_CANDIDATE,) if self.use_arm_warp else ())
 
     @property
     def chunk_steps(self) -> int:
@@ -132,8 +149,11 @@ class CompositeConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> 'CompositeConfig':
-        """Build a config from :meth:`to_dict` output; unknown keys raise ValueError."""
-        data = dict(data)
+        """Build a config from :meth:`to_dict` output; unknown keys raise ValueError.
+
+        Fields added after a file was written take their earlier behaviour (``_LEGACY``).
+        """
+        data = {**_LEGACY, **dict(data)}
         if data.pop('kind', KIND) != KIND:
             raise ValueError(f'not a {KIND} model config: kind {data.get("kind")!r}')
         known = {f.name for f in fields(cls)}
@@ -163,6 +183,8 @@ _REGISTRY: Mapping[str, Callable[[], CompositeConfig]] = types.MappingProxyType(
     'default_no_memory_candidate': _ablation('default_no_memory_candidate', use_memory=False),
     'default_no_carried': _ablation('default_no_carried', use_carried=False),
     'default_no_arm_masks': _ablation('default_no_arm_masks', use_masks=False),
+    'default_no_arm_warp': _ablation('default_no_arm_warp', use_arm_warp=False),
+    'default_no_inpainting': _ablation('default_no_inpainting', inpaint_memory=False),
 })
 
 

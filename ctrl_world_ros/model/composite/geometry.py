@@ -10,6 +10,10 @@ rig calibration of the episode), per view at the model's view size:
   below the fingers, dilated; for a camera on the flange, the whole view if the flange
   moves or the gripper acts. Everything else is the current frame, exactly;
 * ``shift``: the grasp point's pixel motion (what a held object does in a fixed view);
+* ``arm_source``: for the pixels of a moving link at a future frame, where that link's
+  surface was in the current frame (each link's image motion fitted as an affine map
+  from its capsules' projections): the current arm moved link by link to its new pose;
+  ``arm_valid`` where that pixel showed the same link now;
 * ``homography``: for a camera on the flange, the table-plane homography from a future
   frame's pixels to the current frame's (the static world seen from the moved camera);
   the identity for fixed cameras.
@@ -41,6 +45,9 @@ class ChunkGeometry:
         change: [F, V, H, W] float32 0/1, where a future frame may differ from the current.
         shift: [F, V, 2] float32 grasp point motion (u, v), pixels.
         homography: [F, V, 3, 3] float32, future pixel -> current pixel (static world).
+        arm_source: [F, V, H, W, 2] float32, the current-frame pixel (u, v) each future
+            pixel of a moving link comes from (elsewhere the pixel itself).
+        arm_valid: [F, V, H, W] float32 0/1, where ``arm_source`` shows the same link now.
         calibrated: whether the geometry came from a calibration.
 
     """
@@ -52,6 +59,8 @@ class ChunkGeometry:
     change: np.ndarray
     shift: np.ndarray
     homography: np.ndarray
+    arm_source: np.ndarray
+    arm_valid: np.ndarray
     calibrated: bool
 
 
@@ -96,6 +105,8 @@ class GeometryBuilder:
                                                   (2 * dilation + 1, 2 * dilation + 1))
                         if dilation > 0 else None)
         self._flange = renderer.flange_index
+        rows, cols = np.mgrid[0:self._size[0], 0:self._size[1]]
+        self._grid = np.stack([cols, rows], axis=-1).astype(np.float32)
 
     @property
     def renderer(self) -> ArmRenderer:
@@ -117,7 +128,9 @@ class GeometryBuilder:
             occupied=np.zeros((v, h, w), bool),
             occupied_future=np.zeros((frames, v, h, w), bool),
             change=np.ones((frames, v, h, w), np.float32),
-            shift=np.zeros((frames, v, 2), np.float32), homography=eye, calibrated=False)
+            shift=np.zeros((frames, v, 2), np.float32), homography=eye,
+            arm_source=np.broadcast_to(self._grid, (frames, v, h, w, 2)).copy(),
+            arm_valid=np.zeros((frames, v, h, w), np.float32), calibrated=False)
 
     def occupancy(self, poses: np.ndarray, rig: RigCalibration) -> np.ndarray:
         """Return the dilated arm + carry region [V, H, W] bool at link poses [L, 4, 4]."""
@@ -164,6 +177,8 @@ class GeometryBuilder:
         change = np.zeros((frames, v, h, w), np.float32)
         shift = np.zeros((frames, v, 2), np.float32)
         homography = np.broadcast_to(np.eye(3, dtype=np.float32), (frames, v, 3, 3)).copy()
+        arm_source = np.broadcast_to(self._grid, (frames, v, h, w, 2)).copy()
+        arm_valid = np.zeros((frames, v, h, w), np.float32)
         for f in range(frames):
             moved = np.uint16(renderer.moved_bits(current, future[f], gripper_current,
                                                   float(gripper_future[f]), self._tolerance))
@@ -180,7 +195,40 @@ class GeometryBuilder:
                 if moved:
                     region = ((bits & moved) > 0) | ((bits_now[view] & moved) > 0)
                     change[f, view] = self._dilate(region)
+                if moved:
+                    self._link_sources(bits & ~carry, moved, bits_now[view], current,
+                                       future[f], cams_now[view], cams[view],
+                                       arm_source[f, view], arm_valid[f, view])
                 shift[f, view] = (renderer.tcp_pixel(future[f][self._flange], cams[view])
                                   - renderer.tcp_pixel(current[self._flange], cams_now[view]))
         return ChunkGeometry(arm_current, arm_future, occupied, occupied_future, change, shift,
-                             homography, True)
+                             homography, arm_source, arm_valid, True)
+
+    def _link_sources(self, bits: np.ndarray, moved: int, bits_now: np.ndarray,
+                      current: np.ndarray, future: np.ndarray, camera_now: CameraCalibration,
+                      camera: CameraCalibration, source: np.ndarray, valid: np.ndarray) -> None:
+        """Fill ``source`` [H, W, 2] and ``valid`` [H, W] for the moving links of one view.
+
+        Each arm pixel belongs to the most distal link covering it (the hand in front of
+        the forearm); a moving link's pixels take their source from its affine image
+        motion, valid where the current frame shows that link there.
+        """
+        covered = bits > 0
+        if not covered.any():
+            return
+        top = np.full(bits.shape, -1, np.int16)
+        top[covered] = np.floor(np.log2(bits[covered].astype(np.float64))).astype(np.int16)
+        height, width = bits.shape
+        for index in np.unique(top[covered]):
+            if not (moved >> int(index)) & 1:
+                continue
+            pixels = top == index
+            motion = self._renderer.link_motion(int(index), current[index], future[index],
+                                                camera_now, camera)
+            uv = self._grid[pixels] @ motion[:, :2].T.astype(np.float32) + motion[:, 2]
+            source[pixels] = uv
+            cols, rows = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+            inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
+            same = np.zeros(len(uv), bool)
+            same[inside] = (bits_now[rows[inside], cols[inside]] >> int(index)) & 1 > 0
+            valid[pixels] = same

@@ -4,7 +4,7 @@ Why: a small latent video model on a CPU erases the scene's small objects in its
 autoencoder and re-generates every pixel of every frame, so a still scene drifts and the
 imagined world dissolves within a second (``shared/WORLD_MODEL.md``). Here the world is
 predicted in pixel space (three views of 96x160 stacked along the height) as a per-pixel
-mixture of four candidates (``CANDIDATES``):
+mixture of candidates (``CompositeConfig.candidates``):
 
 * ``static``: the current frame as the static world looks from the future camera pose
   (fixed cameras: the current frame itself; the wrist camera: the table-plane homography
@@ -14,7 +14,12 @@ mixture of four candidates (``CANDIDATES``):
 * ``memory``: the background memory, the latest frame in which each pixel was not behind
   the arm (retrieval by the arm's pose: FK-rendered occupancy of every remembered frame);
 * ``generated``: an EDM denoiser's estimate (v-parameterised, pixel space), the part that
-  is sampled: the arm at its new pose and what the gripper does to an object.
+  is sampled: what no candidate shows, above all what the gripper does to an object;
+* ``arm`` (``use_arm_warp``): the current arm moved link by link to its pose at the
+  future frame (each link's image motion from FK and the calibration).
+
+With ``inpaint_memory`` the memory is offered everywhere: pixels it never saw (behind the
+arm since the first frame) hold the current frame inpainted there.
 
 A small UNet sees the noisy target, the candidates and the arm masks (FK + the episode's
 camera calibration) and outputs the candidates' logits and the generated pixels. Pixels
@@ -34,8 +39,7 @@ import torch
 from torch import nn
 
 from ctrl_world_ros.model.cancellation import check_stop, StopCheck
-from ctrl_world_ros.model.composite.config import (
-    CANDIDATES, CompositeConfig, get_composite_config)
+from ctrl_world_ros.model.composite.config import CompositeConfig, get_composite_config
 from ctrl_world_ros.model.composite.geometry import ChunkGeometry
 from ctrl_world_ros.model.composite.network import CompositeNetwork
 
@@ -54,12 +58,15 @@ class ChunkInputs:
         static: [B, F, 3, VH, W] the static candidate per future frame.
         carried: [B, F, 3, VH, W] the carried candidate.
         memory: [B, 3, VH, W] the background memory.
-        memory_valid: [B, 1, VH, W] where the memory holds a pixel.
+        memory_valid: [B, 1, VH, W] where the memory holds a pixel it saw.
+        memory_offered: [B, 1, VH, W] where the memory candidate is offered.
         arm_current: [B, 1, VH, W] the arm now.
         arm_future: [B, F, 1, VH, W] the arm at each future frame.
         change: [B, F, 1, VH, W] the change gate.
         calibrated: [B] 1.0 where the chunk had a calibration.
         features: [B, F, POSE_FEATURES] per-frame pose features.
+        arm: [B, F, 3, VH, W] the arm candidate (``None`` without ``use_arm_warp``).
+        arm_valid: [B, F, 1, VH, W] where it is offered (``None`` likewise).
 
     """
 
@@ -73,6 +80,9 @@ class ChunkInputs:
     change: torch.Tensor
     calibrated: torch.Tensor
     features: torch.Tensor
+    memory_offered: torch.Tensor
+    arm: Optional[torch.Tensor] = None
+    arm_valid: Optional[torch.Tensor] = None
 
     @property
     def batch(self) -> int:
@@ -124,6 +134,31 @@ def _warp(images: np.ndarray, homography: np.ndarray) -> np.ndarray:
         out[view] = cv2.warpPerspective(images[view], matrix.astype(np.float64), (width, height),
                                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                         borderMode=cv2.BORDER_REPLICATE)
+    return out
+
+
+def _remap(images: np.ndarray, source: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Return views [V, H, W, 3] sampled at ``source`` [V, H, W, 2] where ``valid`` [V, H, W]."""
+    import cv2
+
+    out = images.copy()
+    for view in range(images.shape[0]):
+        if valid[view].any():
+            moved = cv2.remap(images[view], source[view], None, cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_REPLICATE)
+            np.copyto(out[view], moved, where=valid[view][..., None] > 0.5)
+    return out
+
+
+def _inpaint(images: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """Return views [V, H, W, 3] with the pixels not ``seen`` [V, H, W] inpainted (Telea)."""
+    import cv2
+
+    out = images.copy()
+    for view in range(images.shape[0]):
+        hole = ~seen[view]
+        if hole.any() and not hole.all():
+            out[view] = cv2.inpaint(images[view], hole.astype(np.uint8), 3, cv2.INPAINT_TELEA)
     return out
 
 
@@ -204,8 +239,9 @@ class CompositeWorldModel(nn.Module):
                              f', got {current.dtype} {current.shape}')
         if len(geometry) != current.shape[0]:
             raise ValueError(f'{len(geometry)} geometries for {current.shape[0]} chunks')
-        statics, carrieds, valid = [], [], np.asarray(memory_valid, bool).copy()
+        statics, carrieds, arms, valid = [], [], [], np.asarray(memory_valid, bool).copy()
         memory = np.asarray(memory).copy()
+        offered = valid.copy()
         for b, geo in enumerate(geometry):
             if not (geo.calibrated and cfg.use_masks):
                 geometry_b = None
@@ -217,11 +253,20 @@ class CompositeWorldModel(nn.Module):
                 carrieds.append(statics[-1])
                 memory[b] = current[b]
                 valid[b] = False
+                offered[b] = False
+                arms.append(statics[-1])
                 continue
             statics.append(np.stack([_warp(current[b], geo.homography[f])
                                      for f in range(frames)]))
             carrieds.append(np.stack([_warp(current[b], _translation(geo.shift[f]))
                                       for f in range(frames)]))
+            if cfg.use_arm_warp:
+                arms.append(np.stack([_remap(current[b], geo.arm_source[f], geo.arm_valid[f])
+                                      for f in range(frames)]))
+            if cfg.inpaint_memory:
+                memory[b] = np.where(valid[b][..., None], memory[b], current[b])
+                memory[b] = _inpaint(memory[b], valid[b])
+                offered[b] = True
 
         def tensor(array):
             return torch.from_numpy(np.ascontiguousarray(array)).to(self.device)
@@ -244,7 +289,10 @@ class CompositeWorldModel(nn.Module):
             arm_future=tensor(_stack_masks(masks('arm_future'))),
             change=tensor(_stack_masks(change)),
             calibrated=tensor(calibrated),
-            features=tensor(self.pose_features(current_pose, future_poses)))
+            features=tensor(self.pose_features(current_pose, future_poses)),
+            memory_offered=tensor(_stack_masks(offered)),
+            arm=tensor(_stack_views(np.stack(arms))) if cfg.use_arm_warp else None,
+            arm_valid=tensor(_stack_masks(masks('arm_valid'))) if cfg.use_arm_warp else None)
 
     # ------------------------------------------------------------------ denoiser
 
@@ -263,7 +311,8 @@ class CompositeWorldModel(nn.Module):
             noisy: [B, F, 3, VH, W] noisy future frames (pixels in [-1, 1] + noise).
             sigma: [B] noise levels > 0.
             inputs: the chunks' inputs (:meth:`prepare`).
-            return_weights: also return the candidate weights [B, F, 4, VH, W].
+            return_weights: also return the candidate weights [B, F, K, VH, W]
+                (``config.candidates`` order).
 
         """
         cfg = self.config
@@ -285,20 +334,28 @@ class CompositeWorldModel(nn.Module):
         static, carried = per_frame(inputs.static), per_frame(inputs.carried)
         memory, valid = repeat(inputs.memory), repeat(inputs.memory_valid)
         change = per_frame(inputs.change)
-        network_in = torch.cat([
-            c_in * flat, static, carried, memory, repeat(inputs.arm_current),
-            per_frame(inputs.arm_future), change, valid, repeat(calibrated)], dim=1)
-        out = self.network(network_in, per_frame(inputs.features), c_noise.reshape(-1))
-        logits, velocity = out[:, :len(CANDIDATES)], out[:, len(CANDIDATES):]
+        parts = [c_in * flat, static, carried, memory, repeat(inputs.arm_current),
+                 per_frame(inputs.arm_future), change, valid, repeat(calibrated)]
+        if cfg.use_arm_warp:
+            arm, arm_valid = per_frame(inputs.arm), per_frame(inputs.arm_valid)
+            parts += [arm, arm_valid]
+        out = self.network(torch.cat(parts, dim=1), per_frame(inputs.features),
+                           c_noise.reshape(-1))
+        count = len(cfg.candidates)
+        logits, velocity = out[:, :count], out[:, count:]
         generated = c_skip * flat + c_out * velocity
         blocked = torch.full_like(logits[:, :1], _BLOCKED)
         carried_logit = logits[:, 1:2] if cfg.use_carried else blocked
-        memory_logit = (torch.where(valid > 0.5, logits[:, 2:3], blocked) if cfg.use_memory
+        offered = repeat(inputs.memory_offered)
+        memory_logit = (torch.where(offered > 0.5, logits[:, 2:3], blocked) if cfg.use_memory
                         else blocked)
-        weights = torch.softmax(torch.cat([logits[:, :1], carried_logit, memory_logit,
-                                           logits[:, 3:4]], dim=1), dim=1)
-        mixed = (weights[:, 0:1] * static + weights[:, 1:2] * carried
-                 + weights[:, 2:3] * memory + weights[:, 3:4] * generated)
+        columns = [logits[:, :1], carried_logit, memory_logit, logits[:, 3:4]]
+        sources = [static, carried, memory, generated]
+        if cfg.use_arm_warp:
+            columns.append(torch.where(arm_valid > 0.5, logits[:, 4:5], blocked))
+            sources.append(arm)
+        weights = torch.softmax(torch.cat(columns, dim=1), dim=1)
+        mixed = sum(weights[:, k:k + 1] * source for k, source in enumerate(sources))
         x0 = torch.where(change > 0.5, mixed, static).reshape(noisy.shape)
         if return_weights:
             return x0, weights.reshape((b, f) + weights.shape[1:])

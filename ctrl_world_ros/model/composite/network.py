@@ -13,15 +13,19 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
-from ctrl_world_ros.model.composite.config import CANDIDATES, CompositeConfig
+from ctrl_world_ros.model.composite.config import CompositeConfig
 
 IMAGE_INPUTS = 4
 """RGB inputs of the network: the noisy target and the static, carried, memory candidates."""
 MASK_INPUTS = 5
 """Mask inputs: arm now, arm at the target, change gate, memory valid, calibrated."""
-INPUT_CHANNELS = 3 * IMAGE_INPUTS + MASK_INPUTS
 POSE_FEATURES = 7 + 7 + 6 + 1
 """Per-frame pose features: target pose, current pose (normalised), delta, frame offset."""
+
+
+def input_channels(config: CompositeConfig) -> int:
+    """Return C_in: the RGB and mask inputs, plus the arm candidate and its mask if offered."""
+    return 3 * IMAGE_INPUTS + MASK_INPUTS + (4 if config.use_arm_warp else 0)
 
 
 def _groups(channels: int) -> int:
@@ -70,7 +74,7 @@ class SelfAttention(nn.Module):
 
 
 class CompositeNetwork(nn.Module):
-    """The UNet: [N, INPUT_CHANNELS, V*H, W] + features [N, POSE_FEATURES] + c_noise [N]."""
+    """The UNet: [N, C_in, V*H, W] + features [N, POSE_FEATURES] + c_noise [N]."""
 
     def __init__(self, config: CompositeConfig) -> None:
         """Build the layers for ``config``."""
@@ -79,10 +83,11 @@ class CompositeNetwork(nn.Module):
         w0, w1, w2 = config.widths
         factor = config.stem_factor
         dim = config.token_dim
+        channels = input_channels(config)
         self.token = nn.Sequential(nn.Linear(POSE_FEATURES + 1, dim), nn.SiLU(),
                                    nn.Linear(dim, dim), nn.SiLU())
         # A strided conv = pixel-unshuffle by ``factor`` + a 1x1 conv (one oneDNN call).
-        self.stem = nn.Conv2d(INPUT_CHANNELS, w0, factor, stride=factor)
+        self.stem = nn.Conv2d(channels, w0, factor, stride=factor)
         self.enc0 = ResBlock(w0, w0, dim)
         self.down1 = nn.Conv2d(w0, w1, 3, stride=2, padding=1)
         self.enc1 = ResBlock(w1, w1, dim)
@@ -96,8 +101,8 @@ class CompositeNetwork(nn.Module):
         self.dec0 = ResBlock(2 * w0, w0, dim)
         self.out = nn.ConvTranspose2d(w0, config.head_channels, factor, stride=factor)
         head = config.head_channels
-        self.head_mix = nn.Conv2d(head + INPUT_CHANNELS, 2 * head, 1)
-        self.head_out = nn.Conv2d(2 * head, len(CANDIDATES) + 3, 3, padding=1)
+        self.head_mix = nn.Conv2d(head + channels, 2 * head, 1)
+        self.head_out = nn.Conv2d(2 * head, len(config.candidates) + 3, 3, padding=1)
         nn.init.zeros_(self.head_out.weight)
         nn.init.zeros_(self.head_out.bias)
         # NHWC convolutions are about twice as fast on CPU (oneDNN).
@@ -105,10 +110,10 @@ class CompositeNetwork(nn.Module):
 
     def forward(self, inputs: torch.Tensor, features: torch.Tensor,
                 c_noise: torch.Tensor) -> torch.Tensor:
-        """Return [N, len(CANDIDATES) + 3, V*H, W]: candidate logits, then the generated F.
+        """Return [N, K + 3, V*H, W]: the K candidates' logits, then the generated F.
 
         Args:
-            inputs: [N, INPUT_CHANNELS, V*H, W].
+            inputs: [N, C_in, V*H, W] (:func:`input_channels`).
             features: [N, POSE_FEATURES] per-frame pose features.
             c_noise: [N] EDM noise conditioning ln(sigma) / 4.
 
