@@ -131,6 +131,7 @@ class ArmRenderer:
                               for name in self._links)
         if len(self._links) > 16:
             raise ValueError(f'{len(self._links)} links do not fit a 16-bit mask')
+        self._points = tuple(_capsule_points(capsules) for capsules in self._by_link)
 
     @property
     def links(self) -> Tuple[str, ...]:
@@ -184,14 +185,7 @@ class ArmRenderer:
         Each capsule's end points and the points a radius away from them along the link
         frame's axes: enough to fit how the link's image moves (:meth:`link_motion`).
         """
-        points = []
-        for capsule in self._by_link[index]:
-            for end in (capsule.start, capsule.end):
-                end = np.asarray(end, np.float64)
-                points.append(end)
-                for axis in np.eye(3):
-                    points.extend((end + capsule.radius * axis, end - capsule.radius * axis))
-        return np.array(points)
+        return self._points[index].copy()
 
     def link_motion(self, index: int, before: np.ndarray, after: np.ndarray,
                     camera_before: CameraCalibration,
@@ -203,7 +197,7 @@ class ArmRenderer:
         inverted, for sampling the earlier image at the later pixels). Links behind a
         camera give the identity.
         """
-        local = self.link_points(index)
+        local = self._points[index]
         uv_before, depth_before = project_points(
             camera_before, local @ before[:3, :3].T + before[:3, 3])
         uv_after, depth_after = project_points(
@@ -238,6 +232,18 @@ class ArmRenderer:
         point = flange[:3, 3] + self._tcp_offset * flange[:3, 2]
         uv, _ = project_points(calibration, point)
         return uv
+
+
+def _capsule_points(capsules: Sequence[Capsule]) -> np.ndarray:
+    """Return [N, 3]: each capsule's end points and the points a radius off them on each axis."""
+    points = []
+    for capsule in capsules:
+        for end in (capsule.start, capsule.end):
+            end = np.asarray(end, np.float64)
+            points.append(end)
+            for axis in np.eye(3):
+                points.extend((end + capsule.radius * axis, end - capsule.radius * axis))
+    return np.array(points)
 
 
 def _draw_capsule(image: np.ndarray, capsule: Capsule, pose: np.ndarray,

@@ -303,8 +303,31 @@ class CompositeWorldModel(nn.Module):
         c_in = 1.0 / torch.sqrt(sigma ** 2 + sd ** 2)
         return c_skip, c_out, c_in, torch.log(sigma) / 4.0
 
+    def _per_frame(self, tensor: torch.Tensor) -> torch.Tensor:
+        """[B, F, ...] -> [B*F, ...]."""
+        return tensor.reshape((-1,) + tensor.shape[2:])
+
+    def _repeat(self, tensor: torch.Tensor, frames: int) -> torch.Tensor:
+        """[B, ...] -> [B*F, ...], each chunk's tensor for each of its F frames."""
+        return tensor[:, None].expand((tensor.shape[0], frames) + tensor.shape[1:]).reshape(
+            (-1,) + tensor.shape[1:])
+
+    def condition(self, inputs: ChunkInputs):
+        """Return the network's share of the inputs that are fixed while a chunk is denoised."""
+        cfg = self.config
+        b, f = inputs.batch, inputs.frames
+        calibrated = inputs.calibrated[:, None, None, None].expand(
+            b, 1, cfg.stacked_height, cfg.view_width)
+        parts = [self._per_frame(inputs.static), self._per_frame(inputs.carried),
+                 self._repeat(inputs.memory, f), self._repeat(inputs.arm_current, f),
+                 self._per_frame(inputs.arm_future), self._per_frame(inputs.change),
+                 self._repeat(inputs.memory_valid, f), self._repeat(calibrated, f)]
+        if cfg.use_arm_warp:
+            parts += [self._per_frame(inputs.arm), self._per_frame(inputs.arm_valid)]
+        return self.network.condition(torch.cat(parts, dim=1))
+
     def denoise(self, noisy: torch.Tensor, sigma: torch.Tensor, inputs: ChunkInputs,
-                return_weights: bool = False):
+                return_weights: bool = False, conditioned=None):
         """Return the denoised future frames x0 [B, F, 3, VH, W] of ``noisy`` at ``sigma``.
 
         Args:
@@ -313,6 +336,7 @@ class CompositeWorldModel(nn.Module):
             inputs: the chunks' inputs (:meth:`prepare`).
             return_weights: also return the candidate weights [B, F, K, VH, W]
                 (``config.candidates`` order).
+            conditioned: :meth:`condition` of ``inputs`` when already computed.
 
         """
         cfg = self.config
@@ -321,41 +345,29 @@ class CompositeWorldModel(nn.Module):
         c_skip, c_out, c_in, c_noise = (c.reshape(-1, 1, 1, 1)
                                         for c in self._preconditioning(sig))
         flat = noisy.reshape((b * f,) + noisy.shape[2:])
-
-        def per_frame(tensor):
-            return tensor.reshape((b * f,) + tensor.shape[2:])
-
-        def repeat(tensor):
-            return tensor[:, None].expand((b, f) + tensor.shape[1:]).reshape(
-                (b * f,) + tensor.shape[1:])
-
-        calibrated = inputs.calibrated[:, None, None, None].expand(
-            b, 1, cfg.stacked_height, cfg.view_width)
-        static, carried = per_frame(inputs.static), per_frame(inputs.carried)
-        memory, valid = repeat(inputs.memory), repeat(inputs.memory_valid)
-        change = per_frame(inputs.change)
-        parts = [c_in * flat, static, carried, memory, repeat(inputs.arm_current),
-                 per_frame(inputs.arm_future), change, valid, repeat(calibrated)]
-        if cfg.use_arm_warp:
-            arm, arm_valid = per_frame(inputs.arm), per_frame(inputs.arm_valid)
-            parts += [arm, arm_valid]
-        out = self.network(torch.cat(parts, dim=1), per_frame(inputs.features),
+        if conditioned is None:
+            conditioned = self.condition(inputs)
+        out = self.network(c_in * flat, conditioned, self._per_frame(inputs.features),
                            c_noise.reshape(-1))
         count = len(cfg.candidates)
         logits, velocity = out[:, :count], out[:, count:]
         generated = c_skip * flat + c_out * velocity
         blocked = torch.full_like(logits[:, :1], _BLOCKED)
         carried_logit = logits[:, 1:2] if cfg.use_carried else blocked
-        offered = repeat(inputs.memory_offered)
+        offered = self._repeat(inputs.memory_offered, f)
         memory_logit = (torch.where(offered > 0.5, logits[:, 2:3], blocked) if cfg.use_memory
                         else blocked)
+        static = self._per_frame(inputs.static)
         columns = [logits[:, :1], carried_logit, memory_logit, logits[:, 3:4]]
-        sources = [static, carried, memory, generated]
+        sources = [static, self._per_frame(inputs.carried), self._repeat(inputs.memory, f),
+                   generated]
         if cfg.use_arm_warp:
+            arm_valid = self._per_frame(inputs.arm_valid)
             columns.append(torch.where(arm_valid > 0.5, logits[:, 4:5], blocked))
-            sources.append(arm)
+            sources.append(self._per_frame(inputs.arm))
         weights = torch.softmax(torch.cat(columns, dim=1), dim=1)
         mixed = sum(weights[:, k:k + 1] * source for k, source in enumerate(sources))
+        change = self._per_frame(inputs.change)
         x0 = torch.where(change > 0.5, mixed, static).reshape(noisy.shape)
         if return_weights:
             return x0, weights.reshape((b, f) + weights.shape[1:])
@@ -422,10 +434,11 @@ class CompositeWorldModel(nn.Module):
         x = (noise.to(self.device) * sigmas[0]).expand(
             inputs.batch, inputs.frames, *shape[2:]).contiguous()
         x0 = x
+        conditioned = self.condition(inputs)
         for i in range(steps):
             check_stop(should_stop)
             sigma = torch.full((inputs.batch,), float(sigmas[i]), device=self.device)
-            x0 = self.denoise(x, sigma, inputs)
+            x0 = self.denoise(x, sigma, inputs, conditioned=conditioned)
             if float(sigmas[i + 1]) > 0.0:
                 x = x0 + (sigmas[i + 1] / sigmas[i]) * (x - x0)
         return torch.where(inputs.change > 0.5, x0.clamp(-1.0, 1.0), inputs.static)

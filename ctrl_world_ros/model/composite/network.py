@@ -9,6 +9,8 @@ resolution, where a small head reads them beside the full-resolution inputs and 
 one logit per candidate and the generated pixels' denoiser output (3 channels).
 """
 
+from typing import Tuple
+
 import torch
 from torch import nn
 import torch.nn.functional as F
@@ -108,19 +110,45 @@ class CompositeNetwork(nn.Module):
         # NHWC convolutions are about twice as fast on CPU (oneDNN).
         self.to(memory_format=torch.channels_last)
 
-    def forward(self, inputs: torch.Tensor, features: torch.Tensor,
-                c_noise: torch.Tensor) -> torch.Tensor:
+    def condition(self, inputs: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Return the layers' share of the inputs that stay fixed while a chunk is denoised.
+
+        The stem and the head's first convolution are linear in their inputs, so the part
+        of them that reads the candidates and masks is computed once per chunk.
+
+        Args:
+            inputs: [N, C_in - 3, V*H, W], every input but the noisy target.
+
+        Returns:
+            The stem's share [N, w0, V*H / f, W / f] and the head's [N, 2 head, V*H, W].
+
+        """
+        inputs = inputs.contiguous(memory_format=torch.channels_last)
+        head = self.config.head_channels
+        stem = F.conv2d(inputs, self.stem.weight[:, 3:], self.stem.bias,
+                        stride=self.config.stem_factor)
+        mix = F.conv2d(inputs, self.head_mix.weight[:, head + 3:], self.head_mix.bias)
+        return stem, mix
+
+    def forward(self, noisy: torch.Tensor, conditioned: Tuple[torch.Tensor, torch.Tensor],
+                features: torch.Tensor, c_noise: torch.Tensor) -> torch.Tensor:
         """Return [N, K + 3, V*H, W]: the K candidates' logits, then the generated F.
 
         Args:
-            inputs: [N, C_in, V*H, W] (:func:`input_channels`).
+            noisy: [N, 3, V*H, W] the scaled noisy target (first of the C_in inputs,
+                :func:`input_channels`).
+            conditioned: :meth:`condition` of the other inputs.
             features: [N, POSE_FEATURES] per-frame pose features.
             c_noise: [N] EDM noise conditioning ln(sigma) / 4.
 
         """
+        stem_share, mix_share = conditioned
+        head = self.config.head_channels
         token = self.token(torch.cat([features, c_noise[:, None]], dim=1))
-        inputs = inputs.contiguous(memory_format=torch.channels_last)
-        x0 = self.enc0(self.stem(inputs), token)
+        noisy = noisy.contiguous(memory_format=torch.channels_last)
+        stem = F.conv2d(noisy, self.stem.weight[:, :3], None,
+                        stride=self.config.stem_factor) + stem_share
+        x0 = self.enc0(stem, token)
         x1 = self.enc1(self.down1(x0), token)
         x2 = self.mid1(self.down2(x1), token)
         x2 = self.mid2(self.attention(x2), token)
@@ -128,6 +156,8 @@ class CompositeNetwork(nn.Module):
         u1 = self.dec1(torch.cat([u1, x1], dim=1), token)
         u0 = self.up0(F.interpolate(u1, scale_factor=2.0, mode='nearest'))
         u0 = self.dec0(torch.cat([u0, x0], dim=1), token)
-        head = self.out(F.silu(u0))
-        mixed = F.silu(self.head_mix(torch.cat([head, inputs], dim=1)))
+        features_full = self.out(F.silu(u0))
+        weight = self.head_mix.weight
+        mixed = F.silu(F.conv2d(features_full, weight[:, :head])
+                       + F.conv2d(noisy, weight[:, head:head + 3]) + mix_share)
         return self.head_out(mixed).contiguous()
