@@ -4,8 +4,13 @@ Per chunk: link poses of the current frame and of the chunk's future frames (FK 
 adapter's joints), the chunk geometry from the episode's rig calibration, the background
 memory (newest unoccluded pixel of every frame so far, updated with each published
 frame: pose-conditioned retrieval through the arm's FK-rendered occupancy), then a few
-Euler steps of the model. Without a calibration the model runs without arm masks (said
-once in the log).
+Euler steps of the model.
+
+With ``grasp_memory`` the memory under the grasp point follows the gripper: when it
+closes the remembered pixels there are forgotten (the object may leave with the hand;
+the model then sees the surroundings inpainted), when it opens they are taken from the
+frame of the release (what the hand lets go stays where it was put). Without a
+calibration the model runs without arm masks (said once in the log).
 """
 
 import logging
@@ -22,6 +27,8 @@ from ctrl_world_ros.robot.camera import RigCalibration
 from ctrl_world_ros.robot.description import RobotDescription
 
 LOGGER = logging.getLogger(__name__)
+GRIPPER_ACTS = 0.25
+"""Gripper position (0 open .. 1 closed) whose crossing counts as grasping or releasing."""
 
 
 class CompositePredictor:
@@ -31,11 +38,13 @@ class CompositePredictor:
         model: the model (eval mode).
         steps: Euler steps per chunk.
         description: the arm (link names and URDF for the masks).
+        grasp_memory: let the memory under the grasp point follow the gripper.
 
     """
 
     def __init__(self, model: CompositeWorldModel, steps: int = 2,
-                 description: RobotDescription = RobotDescription()) -> None:
+                 description: RobotDescription = RobotDescription(),
+                 grasp_memory: bool = True) -> None:
         """Build the arm renderer and the geometry builder once."""
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ValueError(f'steps must be a positive int, got {steps!r}')
@@ -49,11 +58,17 @@ class CompositePredictor:
         self._background: Optional[np.ndarray] = None
         self._valid: Optional[np.ndarray] = None
         self._warned = False
+        self._grasp_memory = bool(grasp_memory)
 
     @property
     def calibrated(self) -> bool:
         """Return whether the current episode has a rig calibration."""
         return self._rig is not None
+
+    @property
+    def memory(self):
+        """Return copies of the background memory [V, H, W, 3] and where it saw [V, H, W]."""
+        return self._background.copy(), self._valid.copy()
 
     def reset(self, images: np.ndarray, joints: np.ndarray,
               rig: Optional[RigCalibration]) -> None:
@@ -102,4 +117,26 @@ class CompositePredictor:
         images = unstack_views(frames[0], model.config.num_views)
         if self._rig is not None:
             self._remember(images[:valid_frames], geometry.occupied_future[:valid_frames])
+            if self._grasp_memory:
+                self._follow_gripper(images[:valid_frames], geometry.carry_future,
+                                     np.asarray(grippers, np.float64)[:valid_frames + 1])
         return images
+
+    def _follow_gripper(self, frames: np.ndarray, carry: np.ndarray,
+                        grippers: np.ndarray) -> None:
+        """Forget or take the memory under the grasp point where the gripper acts.
+
+        Args:
+            frames: [N, V, H, W, 3] the chunk's published frames.
+            carry: [F >= N, V, H, W] the carry region of each future frame.
+            grippers: [N + 1] gripper now and at the N frames (0 open .. 1 closed).
+
+        """
+        for index, frame in enumerate(frames):
+            before, after = grippers[index], grippers[index + 1]
+            region = carry[index]
+            if before < GRIPPER_ACTS <= after:
+                self._valid[region] = False
+            elif after < GRIPPER_ACTS <= before:
+                self._background[region] = frame[region]
+                self._valid |= region

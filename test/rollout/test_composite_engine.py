@@ -76,3 +76,34 @@ def test_step_joints_follows_the_given_trajectory(engine, start):
     assert chunk.images.shape == (15, 3, 32, 64, 3)
     with pytest.raises(ValueError, match='joints must be'):
         engine.step_joints(np.zeros((16, 7)), np.zeros(16))
+
+
+def _closing_chunk(predictor, start, grippers):
+    """Run one chunk of the predictor with the arm still and the gripper at ``grippers``."""
+    joints = np.repeat(start.joint_position[None], 6, axis=0)
+    poses = np.zeros((6, 7))
+    return predictor.predict(start.images, joints, grippers, poses,
+                             torch.Generator().manual_seed(0), valid_frames=5)
+
+
+@pytest.mark.parametrize('grasp_memory', [True, False])
+def test_the_memory_under_the_grasp_point_follows_the_gripper(engine, start, grasp_memory):
+    from ctrl_world_ros.rollout.composite_predictor import CompositePredictor
+    config = engine.model.config
+    small = start.resized(config.view_height, config.view_width)
+    predictor = CompositePredictor(engine.model, 1, grasp_memory=grasp_memory)
+    # The episode started with the hand elsewhere: the memory saw the grasp region then.
+    elsewhere = small.joint_position + np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    predictor.reset(small.images, elsewhere, small.calibration)
+    _, seen_before = predictor.memory
+    closing = np.array([0.0, 0.1, 0.2, 0.4, 0.5, 0.5])
+    _closing_chunk(predictor, small, closing)
+    _, seen_closed = predictor.memory
+    forgotten = seen_before & ~seen_closed
+    assert forgotten.any() == grasp_memory  # the grasp region is forgotten when it closes
+    assert not forgotten[2].any()  # the wrist view remembers nothing under the arm anyway
+    frames = _closing_chunk(predictor, small, closing[::-1].copy())
+    background, seen_open = predictor.memory
+    if grasp_memory:
+        assert seen_open[forgotten].all()  # on release: taken from the release frame
+        assert np.array_equal(background[forgotten], frames[2][forgotten])  # 0.4 -> 0.2

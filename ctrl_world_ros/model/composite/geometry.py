@@ -42,6 +42,8 @@ class ChunkGeometry:
         occupied: [V, H, W] bool, the dilated arm (and carry region) now: what the
             background memory must not take from the current frame.
         occupied_future: [F, V, H, W] bool, the same for each future frame.
+        carry_future: [F, V, H, W] bool, the carry region below the fingers (dilated)
+            outside the arm at each future frame: where a held object is.
         change: [F, V, H, W] float32 0/1, where a future frame may differ from the current.
         shift: [F, V, 2] float32 grasp point motion (u, v), pixels.
         homography: [F, V, 3, 3] float32, future pixel -> current pixel (static world).
@@ -56,6 +58,7 @@ class ChunkGeometry:
     arm_future: np.ndarray
     occupied: np.ndarray
     occupied_future: np.ndarray
+    carry_future: np.ndarray
     change: np.ndarray
     shift: np.ndarray
     homography: np.ndarray
@@ -127,6 +130,7 @@ class GeometryBuilder:
             arm_future=np.zeros((frames, v, h, w), np.float32),
             occupied=np.zeros((v, h, w), bool),
             occupied_future=np.zeros((frames, v, h, w), bool),
+            carry_future=np.zeros((frames, v, h, w), bool),
             change=np.ones((frames, v, h, w), np.float32),
             shift=np.zeros((frames, v, 2), np.float32), homography=eye,
             arm_source=np.broadcast_to(self._grid, (frames, v, h, w, 2)).copy(),
@@ -174,6 +178,7 @@ class GeometryBuilder:
                 occupied[view] = self._dilate(bits > 0)
         arm_future = np.zeros((frames, v, h, w), np.float32)
         occupied_future = np.zeros((frames, v, h, w), bool)
+        carry_future = np.zeros((frames, v, h, w), bool)
         change = np.zeros((frames, v, h, w), np.float32)
         shift = np.zeros((frames, v, 2), np.float32)
         homography = np.broadcast_to(np.eye(3, dtype=np.float32), (frames, v, 3, 3)).copy()
@@ -192,6 +197,8 @@ class GeometryBuilder:
                 bits = renderer.render(future[f], cams[view])
                 arm_future[f, view] = (bits & ~carry) > 0
                 occupied_future[f, view] = self._dilate(bits > 0)
+                carry_future[f, view] = self._dilate((bits & carry) > 0) & ~(
+                    arm_future[f, view] > 0)
                 if moved:
                     region = ((bits & moved) > 0) | ((bits_now[view] & moved) > 0)
                     change[f, view] = self._dilate(region)
@@ -201,8 +208,8 @@ class GeometryBuilder:
                                        arm_source[f, view], arm_valid[f, view])
                 shift[f, view] = (renderer.tcp_pixel(future[f][self._flange], cams[view])
                                   - renderer.tcp_pixel(current[self._flange], cams_now[view]))
-        return ChunkGeometry(arm_current, arm_future, occupied, occupied_future, change, shift,
-                             homography, arm_source, arm_valid, True)
+        return ChunkGeometry(arm_current, arm_future, occupied, occupied_future, carry_future,
+                             change, shift, homography, arm_source, arm_valid, True)
 
     def _link_sources(self, bits: np.ndarray, moved: int, bits_now: np.ndarray,
                       current: np.ndarray, future: np.ndarray, camera_now: CameraCalibration,
