@@ -1,14 +1,18 @@
 """Default topics of a recorded episode: names, message types and offered QoS.
 
 These are the defaults of the ROS interface (DESIGN section 3; every name is a parameter
-of the node, so a recorder takes the names it is given and uses these only as defaults).
+of the node, so a recorder takes the names it is given and uses these only as defaults),
+and the topic presets of the robot nodes ('droid': the DROID interface names, 'zed': the
+ZED ROS 2 wrapper's camera names for the three views), resolved by :func:`resolve_topics`.
 """
 
 from dataclasses import dataclass
-from typing import Tuple
+from types import MappingProxyType
+from typing import Mapping, Tuple
 
 from ctrl_world_ros.bag.msg_definitions import split_type_name
 from ctrl_world_ros.bag.qos import qos_preset
+from ctrl_world_ros.robot.camera import VIEWS
 
 EXTERIOR_1_IMAGE = '/exterior_1/image'
 EXTERIOR_2_IMAGE = '/exterior_2/image'
@@ -87,3 +91,83 @@ def default_topic(name: str) -> TopicSpec:
             return spec
     known = ', '.join(spec.name for spec in default_topics())
     raise KeyError(f'{name!r} is not a default episode topic; known: {known}')
+
+
+TOPIC_FIELDS = (
+    'joint_velocity_topic', 'gripper_topic', 'action_topic', 'action_chunk_topic',
+    'instruction_topic', 'exterior_1_image_topic', 'exterior_2_image_topic',
+    'wrist_image_topic', 'exterior_1_camera_info_topic', 'exterior_2_camera_info_topic',
+    'wrist_camera_info_topic', 'joint_states_topic', 'cartesian_pose_topic', 'clock_topic',
+)
+"""The topic-name fields (each '' = from ``topic_preset``)."""
+
+_DROID_TOPICS = MappingProxyType({
+    'joint_velocity_topic': '/joint_velocity_controller/commands',
+    'gripper_topic': '/gripper_controller/commands',
+    'action_topic': '/droid/action',
+    'action_chunk_topic': '/droid/action_chunk',
+    'instruction_topic': '/droid/instruction',
+    'exterior_1_image_topic': '/exterior_1/image',
+    'exterior_2_image_topic': '/exterior_2/image',
+    'wrist_image_topic': '/wrist/image',
+    'joint_states_topic': '/joint_states',
+    'cartesian_pose_topic': '/droid/cartesian_pose',
+    'clock_topic': '/clock',
+})
+
+TOPIC_PRESETS: Mapping[str, Mapping[str, str]] = MappingProxyType({
+    'droid': _DROID_TOPICS,
+    # ZED ROS 2 wrapper (zed_wrapper 4.x) names, one camera per view with camera_name =
+    # the view name: /<camera_name>/zed_node/left/image_rect_color (DROID uses the left
+    # image of every ZED). The non-camera topics keep their DROID names.
+    'zed': MappingProxyType({
+        **_DROID_TOPICS,
+        'exterior_1_image_topic': '/exterior_1/zed_node/left/image_rect_color',
+        'exterior_2_image_topic': '/exterior_2/zed_node/left/image_rect_color',
+        'wrist_image_topic': '/wrist/zed_node/left/image_rect_color',
+    }),
+})
+"""Topic names of each preset (camera-info topics are siblings of the image topics)."""
+
+
+def camera_info_sibling(image_topic: str) -> str:
+    """Return the ``camera_info`` topic beside an image topic (its last name replaced)."""
+    head, _, _ = image_topic.rpartition('/')
+    return f'{head}/camera_info' if head or image_topic.startswith('/') else 'camera_info'
+
+
+@dataclass(frozen=True)
+class TopicNames:
+    """The resolved topic names of a robot node (presets and overrides applied)."""
+
+    joint_velocity: str
+    gripper: str
+    action: str
+    action_chunk: str
+    instruction: str
+    images: Tuple[str, str, str]
+    camera_infos: Tuple[str, str, str]
+    joint_states: str
+    cartesian_pose: str
+    clock: str
+
+
+def resolve_topics(preset: str, names: Mapping[str, str]) -> TopicNames:
+    """Return every topic name: ``names`` (TOPIC_FIELDS -> name) with '' from ``preset``.
+
+    Camera-info topics left empty are the ``camera_info`` siblings of their image topics.
+    """
+    defaults = TOPIC_PRESETS[preset]
+
+    def name(key: str) -> str:
+        return names.get(key, '') or defaults[key]
+
+    images = tuple(name(f'{view}_image_topic') for view in VIEWS)
+    infos = tuple(names.get(f'{view}_camera_info_topic', '') or camera_info_sibling(image)
+                  for view, image in zip(VIEWS, images))
+    return TopicNames(
+        joint_velocity=name('joint_velocity_topic'), gripper=name('gripper_topic'),
+        action=name('action_topic'), action_chunk=name('action_chunk_topic'),
+        instruction=name('instruction_topic'), images=images, camera_infos=infos,
+        joint_states=name('joint_states_topic'),
+        cartesian_pose=name('cartesian_pose_topic'), clock=name('clock_topic'))

@@ -31,18 +31,18 @@ from ctrl_world_ros.bag import topics as T
 from ctrl_world_ros.bag.episode_metadata import EpisodeMetadata
 from ctrl_world_ros.bag.episode_writer import EpisodeWriter
 from ctrl_world_ros.evaluation.records import read_records, run_batch
+from ctrl_world_ros.model.loading import LoadedModel
 from ctrl_world_ros.policies.base import (
     CameraCalibration, check_action_chunk, Policy, PolicyObservation)
 from ctrl_world_ros.policies.registry import make_policy
 from ctrl_world_ros.robot.actions import ARM_DOF, normalize_joint_velocity
-from ctrl_world_ros.robot.camera import RigCalibration
+from ctrl_world_ros.robot.camera import RigCalibration, VIEWS
 from ctrl_world_ros.robot.description import gripper_to_finger
 from ctrl_world_ros.rollout.engine import ImaginationEngine
 from ctrl_world_ros.rollout.initial_observation import InitialObservation
 from ctrl_world_ros.rollout.replay import ImaginedStepWriter, step_time_ns
-from ctrl_world_ros.ros.node_config import VIEWS, WorldModelNodeConfig
-from ctrl_world_ros.ros.world_model_setup import (
-    build_engine, load_world_model, LoadedModel, robot_description)
+from ctrl_world_ros.rollout.session import build_engine, load_world_model
+from ctrl_world_ros.rollout.settings import ImaginationSettings
 from ctrl_world_ros.sim.dataset import SimObservationWriter
 from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
 from ctrl_world_ros.sim.tasks import TASKS
@@ -109,10 +109,10 @@ class PolicyEvalConfig:
                 or self.first_seed < 0:
             raise ValueError(f'first_seed must be an integer >= 0, got {self.first_seed!r}')
 
-    def node_config(self) -> WorldModelNodeConfig:
-        """Return the world-model settings of the imagined episodes (as the node uses)."""
-        return WorldModelNodeConfig(model=self.model, device=self.device,
-                                    sampler_preset=self.sampler_preset)
+    def imagination(self) -> ImaginationSettings:
+        """Return the world-model settings of the imagined episodes (the node's defaults else)."""
+        return ImaginationSettings(model=self.model, device=self.device,
+                                   sampler_preset=self.sampler_preset)
 
     def to_dict(self) -> dict:
         """Return a JSON-ready dict of the fields."""
@@ -331,7 +331,7 @@ def run_sim_episode(env: DroidSimEnv, trial: Trial, config: PolicyEvalConfig,
 
 
 def run_imagined_episode(engine: ImaginationEngine, loaded: LoadedModel,
-                         node_config: WorldModelNodeConfig, trial: Trial,
+                         imagination: ImaginationSettings, trial: Trial,
                          config: PolicyEvalConfig, start: InitialObservation,
                          calibration: Mapping[str, CameraCalibration],
                          path: Optional[Path], judge: Judge,
@@ -362,9 +362,9 @@ def run_imagined_episode(engine: ImaginationEngine, loaded: LoadedModel,
                                      told, extra)
         writer = EpisodeWriter(path.with_name(path.name + '.partial'), metadata,
                                overwrite=True)
-        topics = node_config.topics()
-        twin = ImaginedStepWriter(writer, topics, robot_description(node_config),
-                                  node_config.chunk_steps)
+        topics = T.resolve_topics('droid', {})
+        twin = ImaginedStepWriter(writer, topics, imagination.robot_description(),
+                                  imagination.chunk_steps)
         writer.register_default_topics([T.ACTION, T.INSTRUCTION])
         writer.write(T.INSTRUCTION, msg.string(told), 0)
         twin.last_finger = float(gripper_to_finger(state.gripper_position))
@@ -416,14 +416,14 @@ def run_imagined_episode(engine: ImaginationEngine, loaded: LoadedModel,
                          path, {'policy_start_step': policy_start}), verdict
 
 
-def open_world_model(node_config: WorldModelNodeConfig, log: Callable[[str], None]
+def open_world_model(imagination: ImaginationSettings, log: Callable[[str], None]
                      ) -> Tuple[ImaginationEngine, LoadedModel]:
     """Load the settings' world model and its imagination engine; warn of random weights."""
-    loaded = load_world_model(node_config.model, node_config.device)
+    loaded = load_world_model(imagination.model, imagination.device)
     if loaded.random_weights:
         log(f'WARNING: model {loaded.source!r} has RANDOM weights: the imagined episodes are '
             'noise')
-    return build_engine(node_config, loaded.model), loaded
+    return build_engine(imagination, loaded.model), loaded
 
 
 def resized_views(images: Mapping[str, np.ndarray], height: int,
@@ -483,7 +483,7 @@ class PolicyEvaluation:
         _check_config_file(self._out, config)
         self._env = DroidSimEnv(DroidSimConfig(image_height=config.image_height,
                                                image_width=config.image_width))
-        self._node_config = config.node_config()
+        self._imagination = config.imagination()
         self._loaded: Optional[LoadedModel] = None
         self._engine: Optional[ImaginationEngine] = None
 
@@ -494,7 +494,7 @@ class PolicyEvaluation:
 
     def _world_model(self) -> Tuple[ImaginationEngine, LoadedModel]:
         if self._engine is None:
-            self._engine, self._loaded = open_world_model(self._node_config, self._log)
+            self._engine, self._loaded = open_world_model(self._imagination, self._log)
         return self._engine, self._loaded
 
     def _paths(self, trial: Trial) -> Tuple[Optional[Path], Optional[Path]]:
@@ -527,7 +527,7 @@ class PolicyEvaluation:
             record['real']['judge_model_resolution'] = asdict(self._judge(
                 low_first, low_final, calibration, instruction))
             imagined, verdict = run_imagined_episode(
-                engine, loaded, self._node_config, trial, self._config, real.extra['start'],
+                engine, loaded, self._imagination, trial, self._config, real.extra['start'],
                 calibration,
                 imagined_path, self._judge)
             record['imagined'] = {'success': verdict.success,

@@ -31,6 +31,7 @@ from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Uni
 from tqdm import tqdm
 
 from ctrl_world_ros.bag.errors import BagError
+from ctrl_world_ros.bag.topics import resolve_topics
 from ctrl_world_ros.data.lerobot_writer import LeRobotWriter
 from ctrl_world_ros.evaluation.policy_eval import (
     Judge, Judgement, open_world_model, PolicyEvalConfig, Prelude, run_imagined_episode,
@@ -40,14 +41,15 @@ from ctrl_world_ros.evaluation.ranking import wilson_interval
 from ctrl_world_ros.evaluation.records import read_records, run_batch
 from ctrl_world_ros.improvement.perturbations import (
     ParaphraseConfig, Paraphraser, Perturbation, plan_perturbations)
+from ctrl_world_ros.model.loading import LoadedModel
 from ctrl_world_ros.policies.bc import BCConfig
 from ctrl_world_ros.policies.registry import JointInterpolationPolicy, make_policy
+from ctrl_world_ros.robot.camera import VIEWS
 from ctrl_world_ros.robot.description import RobotDescription
 from ctrl_world_ros.rollout.engine import ImaginationEngine
 from ctrl_world_ros.rollout.initial_observation import from_droid_episode, InitialObservation
-from ctrl_world_ros.ros.node_config import SetupError, VIEWS, WorldModelNodeConfig
-from ctrl_world_ros.ros.world_model_setup import (
-    LoadedModel, observation_from_episode, robot_description)
+from ctrl_world_ros.rollout.session import observation_from_episode
+from ctrl_world_ros.rollout.settings import SetupError
 from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
 from ctrl_world_ros.sim.tasks import check_task_name
 from ctrl_world_ros.training.bc import read_demonstration
@@ -283,8 +285,7 @@ class ImprovementLoop:
         _check_config_file(self._out, config)
         self._paraphraser = Paraphraser(config.paraphrases)
         self._episode_config = config.evaluation_config()
-        self._node_config = WorldModelNodeConfig(model=config.model, device=config.device,
-                                                 sampler_preset=config.sampler_preset)
+        self._imagination = self._episode_config.imagination()
         self._env: Optional[DroidSimEnv] = None
         self._loaded: Optional[LoadedModel] = None
         self._engine: Optional[ImaginationEngine] = None
@@ -305,7 +306,7 @@ class ImprovementLoop:
 
     def _world_model(self) -> Tuple[ImaginationEngine, LoadedModel]:
         if self._engine is None:
-            self._engine, self._loaded = open_world_model(self._node_config, self._log)
+            self._engine, self._loaded = open_world_model(self._imagination, self._log)
         return self._engine, self._loaded
 
     def _start(self, task: str, seed: int) -> Tuple[InitialObservation, dict]:
@@ -335,8 +336,8 @@ class ImprovementLoop:
             if path.suffix.lower() == '.json':
                 start = from_droid_episode(path)
             else:
-                start = observation_from_episode(path, self._node_config.topics(),
-                                                 robot_description(self._node_config))
+                start = observation_from_episode(path, resolve_topics('droid', {}),
+                                                 self._imagination.robot_description())
         except (OSError, BagError, SetupError) as error:
             raise ValueError(f'cannot read the initial observation {path}: {error}') from None
         if self._config.instruction:
@@ -388,7 +389,7 @@ class ImprovementLoop:
         else:
             engine, loaded = self._world_model()
             result, verdict = run_imagined_episode(
-                engine, loaded, self._node_config, trial, self._episode_config, start,
+                engine, loaded, self._imagination, trial, self._episode_config, start,
                 calibration, path, self._judge or _no_judge,
                 instruction=perturbation.instruction, prelude=prelude, extra=extra)
             model_name = loaded.name

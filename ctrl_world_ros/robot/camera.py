@@ -11,6 +11,23 @@ from typing import Mapping, Tuple
 
 import numpy as np
 
+VIEWS = ('exterior_1', 'exterior_2', 'wrist')
+"""Camera views of a DROID rig, in the order of the world model's views."""
+
+HORIZONTAL_FOV_DEG = 100.0
+"""Horizontal field of view of the stand-in pinhole model: about a ZED 2 at HD720.
+
+A world model has no camera calibration; this is a plausible stand-in so that tools that
+need a ``CameraInfo`` work. Do not use it for metric reconstruction.
+"""
+
+
+def pinhole_intrinsics(height: int, width: int,
+                       horizontal_fov_deg: float = HORIZONTAL_FOV_DEG) -> np.ndarray:
+    """Return the 3x3 camera matrix K of a square-pixel pinhole with its centre mid-image."""
+    focal = (width / 2.0) / math.tan(math.radians(horizontal_fov_deg) / 2.0)
+    return np.array([[focal, 0.0, width / 2.0], [0.0, focal, height / 2.0], [0.0, 0.0, 1.0]])
+
 
 @dataclass(frozen=True)
 class CameraCalibration:

@@ -11,8 +11,9 @@ state, and the imagined twin is written as an episode file with the node's topic
 types, QoS and stamps (step k at the recorded step-0 stamp + k / 15 s), plus a copy of
 the recorded commands, so ``EpisodeReader`` reads the recording and its twin alike.
 
-Plain Python (the node's set-up helpers in ``ctrl_world_ros.ros.world_model_setup`` and
-the message helpers of ``ctrl_world_ros.ros.conversions`` import no rclpy).
+Plain Python: the engine is built as the node builds it (``rollout.session`` from
+``rollout.settings.ImaginationSettings``), the messages are read with the node's command
+helpers (``rollout.command_messages``); no rclpy.
 """
 
 from collections import Counter
@@ -34,17 +35,18 @@ from ctrl_world_ros.bag.episode_writer import EpisodeWriter
 from ctrl_world_ros.bag.playback import resolve_bag_path
 from ctrl_world_ros.bag.qos import QosProfile
 from ctrl_world_ros.bag.topics import (
-    CAMERA_INFO_TYPE, CLOCK_TYPE, IMAGE_TYPE, JOINT_STATE_TYPE, POSE_STAMPED_TYPE)
+    CAMERA_INFO_TYPE, CLOCK_TYPE, IMAGE_TYPE, JOINT_STATE_TYPE, POSE_STAMPED_TYPE,
+    resolve_topics, TOPIC_PRESETS, TopicNames)
 from ctrl_world_ros.robot.actions import CONTROL_HZ
+from ctrl_world_ros.robot.camera import pinhole_intrinsics, VIEWS
 from ctrl_world_ros.robot.description import gripper_to_finger, RobotDescription
 from ctrl_world_ros.rollout.command_buffer import (
-    CommandBuffer, CommandBufferConfig, CommandChunk, CommandResult)
+    CommandBuffer, CommandBufferConfig, CommandChunk, CommandResult, VELOCITY_UNITS)
+from ctrl_world_ros.rollout.command_messages import float_array, trajectory_chunk
 from ctrl_world_ros.rollout.engine import ChunkPrediction
-from ctrl_world_ros.ros.conversions import float_array, pinhole_intrinsics, trajectory_chunk
-from ctrl_world_ros.ros.node_config import (
-    TOPIC_PRESETS, TopicNames, VIEWS, WorldModelNodeConfig)
-from ctrl_world_ros.ros.world_model_setup import (
-    build_engine, load_world_model, observation_from_episode, robot_description)
+from ctrl_world_ros.rollout.session import (
+    build_engine, load_world_model, observation_from_episode)
+from ctrl_world_ros.rollout.settings import check_choice, ImaginationSettings
 
 NS_PER_S = 1_000_000_000
 TWIN_SUFFIX = '.imagined.mcap'
@@ -111,18 +113,17 @@ class ReplayConfig:
         if self.topic_preset not in TOPIC_PRESET_CHOICES:
             raise ValueError(f'topic_preset must be one of {TOPIC_PRESET_CHOICES}, got '
                              f'{self.topic_preset!r}')
-        self.node_config(seed=0, topic_preset='droid')  # validates every engine field
+        check_choice('velocity_units', self.velocity_units, VELOCITY_UNITS)
+        self.imagination(seed=0)  # validates every engine field
 
-    def node_config(self, seed: int, topic_preset: str) -> WorldModelNodeConfig:
-        """Return the node settings that build the same engine (raises ValueError if bad)."""
-        return WorldModelNodeConfig(
+    def imagination(self, seed: int) -> ImaginationSettings:
+        """Return the settings that build the engine, as the node's (raises ValueError if bad)."""
+        return ImaginationSettings(
             model=self.model, device=self.device, adapter=self.adapter,
             sampler_preset=self.sampler_preset, steps=self.steps, guidance=self.guidance,
             history_mode=self.history_mode, frame_fill=self.frame_fill, seed=seed,
             robot_model=self.robot_model, joint_prefix=self.joint_prefix,
-            chunk_steps=self.chunk_steps, max_queued_steps=max(150, 2 * self.chunk_steps),
-            velocity_units=self.velocity_units, topic_preset=topic_preset,
-            torch_threads=self.torch_threads)
+            chunk_steps=self.chunk_steps, torch_threads=self.torch_threads)
 
 
 @dataclass(frozen=True)
@@ -197,8 +198,8 @@ def resolve_topic_preset(requested: str, available: Iterable[str]) -> str:
     if requested != 'auto':
         return requested
     names = set(available)
-    droid = WorldModelNodeConfig(topic_preset='droid').topics().images
-    zed = WorldModelNodeConfig(topic_preset='zed').topics().images
+    droid = resolve_topics('droid', {}).images
+    zed = resolve_topics('zed', {}).images
     if not all(t in names for t in droid) and all(t in names for t in zed):
         return 'zed'
     return 'droid'
@@ -403,16 +404,16 @@ def replay_actions(bag: Union[str, Path], out: Optional[Union[str, Path]] = None
         seed = config.seed
         if seed is None:
             seed = recorded.seed if recorded is not None and recorded.seed is not None else 0
-        node_config = config.node_config(seed=seed, topic_preset=preset)
-        topics = node_config.topics()
-        description = robot_description(node_config)
+        imagination = config.imagination(seed=seed)
+        topics = resolve_topics(preset, {})
+        description = imagination.robot_description()
         observation = observation_from_episode(source, topics, description)
         joint_topic = topics.joint_states if topics.joint_states in available else None
         if joint_topic is None:
             raise ValueError(f'{source}: no joint states on {topics.joint_states}')
         start_ns = _first_stamp_ns(reader, joint_topic)
-        commands = recorded_commands(reader, topics, description, node_config.chunk_steps,
-                                     node_config.velocity_units, observation.gripper_position,
+        commands = recorded_commands(reader, topics, description, imagination.chunk_steps,
+                                     config.velocity_units, observation.gripper_position,
                                      config.max_steps)
         command_topics = [topics.gripper, topics.joint_velocity, topics.action,
                           topics.action_chunk, topics.instruction]
@@ -427,11 +428,11 @@ def replay_actions(bag: Union[str, Path], out: Optional[Union[str, Path]] = None
     for text, count in commands.warnings:
         log(f'replay: {text}' + (f' ({count - 1} more like this)' if count > 1 else ''))
 
-    loaded = load_world_model(node_config.model, node_config.device, seed)
+    loaded = load_world_model(imagination.model, imagination.device, seed)
     if loaded.random_weights:
         log(f'WARNING: model {loaded.source!r} is a config name: RANDOM, untrained weights; '
             'the imagined twin is noise. Pass a checkpoint folder for real predictions.')
-    engine = build_engine(node_config, loaded.model)
+    engine = build_engine(imagination, loaded.model)
     observation = replace(observation, source=f'mcap:{source}')
     state = engine.reset(observation, seed=seed)
     metadata = EpisodeMetadata(
@@ -441,7 +442,7 @@ def replay_actions(bag: Union[str, Path], out: Optional[Union[str, Path]] = None
                'source_model_name': recorded.model_name if recorded is not None else '',
                'model_source': loaded.source,
                'random_weights': str(loaded.random_weights).lower(),
-               'adapter': node_config.adapter, 'sampler_preset': node_config.sampler_preset,
+               'adapter': imagination.adapter, 'sampler_preset': imagination.sampler_preset,
                'sim_start_ns': str(start_ns), 'command_steps': str(commands.num_steps)})
     settings = {'source': str(source), 'topic_preset': preset, 'seed': seed,
                 **{k: v for k, v in asdict(config).items() if k != 'seed'}}
@@ -449,7 +450,7 @@ def replay_actions(bag: Union[str, Path], out: Optional[Union[str, Path]] = None
     with EpisodeWriter(out, metadata, overwrite=overwrite) as writer:
         writer.add_attachment(SETTINGS_ATTACHMENT, 'application/yaml',
                               yaml.safe_dump(settings, sort_keys=False).encode())
-        twin = ImaginedStepWriter(writer, topics, description, node_config.chunk_steps)
+        twin = ImaginedStepWriter(writer, topics, description, imagination.chunk_steps)
         for name in copied:
             writer.register_topic(name, copied_types[name], copied_qos[name])
         twin.last_finger = float(gripper_to_finger(state.gripper_position))

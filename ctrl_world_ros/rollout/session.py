@@ -1,38 +1,35 @@
-"""Build what the world-model node runs from its settings (plain Python, no rclpy).
+"""Build an imagination session from its settings (plain Python, no rclpy).
 
 The world model (a registered config with random weights, or a checkpoint folder), the
-imagination engine (sampler, history, adapter, forward kinematics) and the initial
-observation of every episode (a DROID annotation, an MCAP episode, image files, or a
-neutral grey scene). Every failure is a :class:`SetupError` (defined in ``node_config``,
-importable from here too) whose message says what was asked for and what exists, so the
-node can print it and exit with a non-zero status.
+imagination engine (sampler, history, adapter, forward kinematics) of
+:class:`~ctrl_world_ros.rollout.settings.ImaginationSettings`, and initial observations
+(the first frame of an MCAP episode, or a neutral grey scene). Every failure is a
+:class:`~ctrl_world_ros.rollout.settings.SetupError` whose message says what was asked for
+and what exists, so a node or a tool can print it and exit with a non-zero status. The
+world-model node's own set-up (its initial-observation parameters) is
+``ctrl_world_ros.ros.world_model_setup``.
 """
 
 from dataclasses import replace
 from pathlib import Path
-from typing import Optional, Sequence, Tuple
+from typing import Sequence, Tuple
 
 import numpy as np
 import torch
 
 from ctrl_world_ros.bag.episode_reader import EpisodeReader
-from ctrl_world_ros.bag.errors import BagError
-from ctrl_world_ros.bag.topics import IMAGE_TOPICS, JOINT_STATES
+from ctrl_world_ros.bag.topics import IMAGE_TOPICS, JOINT_STATES, TopicNames
 from ctrl_world_ros.model import loading
 from ctrl_world_ros.model.composite.model import CompositeWorldModel
-from ctrl_world_ros.model.loading import (  # noqa: F401 (re-exported for the ROS layer)
-    LoadedModel, ModelLoadError, RANDOM_PREFIX, weights_hash, WorldModel)
+from ctrl_world_ros.model.loading import LoadedModel, ModelLoadError, WorldModel
 from ctrl_world_ros.model.sampler import get_sampler_preset, with_overrides
-from ctrl_world_ros.model.shipped import SIM_START
 from ctrl_world_ros.robot.adapters import load_adapter
-from ctrl_world_ros.robot.description import (
-    DROID_RESET_POSE, RobotDescription)
+from ctrl_world_ros.robot.description import DROID_RESET_POSE, RobotDescription
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
 from ctrl_world_ros.rollout.engine import ImaginationConfig, ImaginationEngine
 from ctrl_world_ros.rollout.history import HistoryConfig
-from ctrl_world_ros.rollout.initial_observation import (
-    from_droid_episode, from_episode_bag, from_image_files, InitialObservation)
-from ctrl_world_ros.ros.node_config import SetupError, TopicNames, WorldModelNodeConfig
+from ctrl_world_ros.rollout.initial_observation import from_episode_bag, InitialObservation
+from ctrl_world_ros.rollout.settings import ImaginationSettings, SetupError
 
 NEUTRAL = 'neutral'
 """``initial_observation`` value of the neutral grey scene."""
@@ -69,17 +66,12 @@ def default_history_indices(num_history: int) -> Tuple[int, ...]:
     return (0,) + tuple(-4 * j for j in range(num_history - 2, 0, -1)) + (-1,)
 
 
-def robot_description(config: WorldModelNodeConfig) -> RobotDescription:
-    """Return the arm description of the settings."""
-    return RobotDescription(model=config.robot_model, joint_prefix=config.resolved_joint_prefix)
-
-
-def build_engine(config: WorldModelNodeConfig, model: WorldModel) -> ImaginationEngine:
+def build_engine(config: ImaginationSettings, model: WorldModel) -> ImaginationEngine:
     """Return the imagination engine of the settings around ``model``."""
     try:
         if isinstance(model, CompositeWorldModel):
             adapter = load_adapter(config.adapter)
-            kinematics = ForwardKinematics(robot_description(config), device='cpu')
+            kinematics = ForwardKinematics(config.robot_description(), device='cpu')
             return ImaginationEngine(model, adapter, kinematics, ImaginationConfig(
                 chunk_steps=config.chunk_steps, frame_fill=config.frame_fill,
                 composite_steps=config.steps or ImaginationConfig.composite_steps))
@@ -94,7 +86,7 @@ def build_engine(config: WorldModelNodeConfig, model: WorldModel) -> Imagination
         history = HistoryConfig(mode=config.history_mode,
                                 indices=default_history_indices(model.config.num_history))
         adapter = load_adapter(config.adapter)
-        kinematics = ForwardKinematics(robot_description(config), device='cpu')
+        kinematics = ForwardKinematics(config.robot_description(), device='cpu')
         return ImaginationEngine(model, adapter, kinematics, ImaginationConfig(
             sampler=sampler, history=history, chunk_steps=config.chunk_steps,
             frame_fill=config.frame_fill))
@@ -131,34 +123,3 @@ def observation_from_episode(path: Path, topics: TopicNames,
     joints = [*description.joint_names, description.gripper_joint_name]
     observation = from_episode_bag(path, names, joint_topic, joint_names=joints)
     return replace(observation, source=f'mcap:{path}')
-
-
-def load_initial_observation(config: WorldModelNodeConfig, view_size: Tuple[int, int],
-                             description: RobotDescription
-                             ) -> Tuple[InitialObservation, Optional[str]]:
-    """Return the initial observation of the settings and a warning to log (or None)."""
-    source = config.initial_observation
-    try:
-        if source.lower().endswith('.json'):
-            observation = from_droid_episode(Path(source).expanduser(), config.initial_frame)
-        elif source.lower().endswith('.mcap'):
-            observation = observation_from_episode(Path(source).expanduser(), config.topics(),
-                                                   description)
-        elif config.initial_images:
-            joints = config.initial_joints or tuple(DROID_RESET_POSE)
-            observation = from_image_files(config.initial_images, joints,
-                                           config.initial_gripper)
-        elif source == NEUTRAL or not SIM_START.is_file():
-            observation = neutral_observation(*view_size, config.initial_joints,
-                                              config.initial_gripper)
-            return observation, (
-                'episodes start from a neutral grey scene at the given or DROID reset joints; '
-                'the world model has nothing real to imagine from')
-        else:
-            observation = from_episode_bag(SIM_START)
-    except (OSError, ValueError, BagError) as error:
-        raise SetupError(f'cannot read the initial observation: {error}') from None
-    if observation.num_views != 3:
-        raise SetupError(f'the initial observation has {observation.num_views} views, the '
-                         'node needs 3 (exterior_1, exterior_2, wrist)')
-    return observation, None

@@ -3,12 +3,12 @@
 Outputs: camera images (rgb8 / bgra8), a pinhole ``CameraInfo`` (stand-in or given K),
 ``JointState``, ``PoseStamped`` from xyz + scipy euler 'xyz', ``Clock``, stamps.
 Inputs: ``Float64MultiArray`` and ``JointTrajectory`` commands to float64 arrays
-(shape checks are left to the command buffer, which refuses wrong lengths and NaN / Inf
-with a reason).
+(``ctrl_world_ros.rollout.command_messages``, plain Python so that the replay of recorded
+messages uses them too; shape checks are left to the command buffer, which refuses wrong
+lengths and NaN / Inf with a reason).
 """
 
-import math
-from typing import Optional, Sequence, Tuple
+from typing import Optional, Sequence
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped
@@ -16,23 +16,15 @@ import numpy as np
 from rosgraph_msgs.msg import Clock
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, Image, JointState
-from std_msgs.msg import Float64MultiArray, Header
-from trajectory_msgs.msg import JointTrajectory
+from std_msgs.msg import Header
 
-from ctrl_world_ros.robot.description import finger_to_gripper
+from ctrl_world_ros.robot.camera import (  # noqa: F401 (part of this module's interface)
+    HORIZONTAL_FOV_DEG, pinhole_intrinsics)
+from ctrl_world_ros.rollout.command_messages import (  # noqa: F401 (as above)
+    float_array, GRIPPER_PSEUDO_JOINT, trajectory_chunk)
 
 ENCODINGS = ('rgb8', 'bgra8')
 """Image encodings the node publishes."""
-
-HORIZONTAL_FOV_DEG = 100.0
-"""Horizontal field of view of the published pinhole model: about a ZED 2 at HD720.
-
-A world model has no camera calibration; this is a plausible stand-in so that tools that
-need a ``CameraInfo`` work. Do not use it for metric reconstruction.
-"""
-
-GRIPPER_PSEUDO_JOINT = 'gripper'
-"""A ``JointTrajectory`` joint name whose positions are DROID gripper values (0 .. 1)."""
 
 NS_PER_S = 1_000_000_000
 
@@ -84,13 +76,6 @@ def image_to_rgb(message: Image) -> np.ndarray:
     return np.ascontiguousarray(pixels[..., :3] if channels == 3 else pixels[..., 2::-1])
 
 
-def pinhole_intrinsics(height: int, width: int,
-                       horizontal_fov_deg: float = HORIZONTAL_FOV_DEG) -> np.ndarray:
-    """Return the 3x3 camera matrix K of a square-pixel pinhole with its centre mid-image."""
-    focal = (width / 2.0) / math.tan(math.radians(horizontal_fov_deg) / 2.0)
-    return np.array([[focal, 0.0, width / 2.0], [0.0, focal, height / 2.0], [0.0, 0.0, 1.0]])
-
-
 def camera_info_message(height: int, width: int, time_ns: int, frame_id: str,
                         k: Optional[np.ndarray] = None) -> CameraInfo:
     """Return the ``CameraInfo`` of a rectified pinhole view (no distortion, R = I).
@@ -139,57 +124,3 @@ def pose_message(pose: Sequence[float], time_ns: int, frame_id: str) -> PoseStam
 def clock_message(time_ns: int) -> Clock:
     """Return a ``rosgraph_msgs/Clock`` at ``time_ns``."""
     return Clock(clock=stamp(time_ns))
-
-
-def float_array(message: Float64MultiArray) -> np.ndarray:
-    """Return the values of a ``Float64MultiArray`` (after ``layout.data_offset``)."""
-    return np.asarray(message.data, np.float64)[int(message.layout.data_offset):]
-
-
-def trajectory_chunk(message: JointTrajectory, arm_joints: Sequence[str],
-                     finger_joint: str) -> Tuple[np.ndarray, Optional[np.ndarray]]:
-    """Return (velocities [N, 7], gripper [N] or None) of a chunk ``JointTrajectory``.
-
-    Each point is one control step. The 7 arm velocities are taken by joint name from
-    ``velocities`` (``joint_names`` must hold the 7 arm joints; an empty ``joint_names``
-    means exactly the 7 arm joints in order). The gripper comes from ``positions`` of the
-    finger joint (opening in m, as on /joint_states, converted with ``finger_to_gripper``)
-    or of the pseudo-joint ``'gripper'`` (DROID 0 open .. 1 closed); None when neither is
-    named.
-    ``time_from_start`` is not used.
-
-    Raises:
-        ValueError: unknown or missing joints, wrong lengths, no points.
-
-    """
-    names = list(message.joint_names) or list(arm_joints)
-    if len(set(names)) != len(names):
-        raise ValueError(f'joint_names repeat a joint: {names}')
-    missing = [name for name in arm_joints if name not in names]
-    extra = [name for name in names if name not in arm_joints
-             and name not in (finger_joint, GRIPPER_PSEUDO_JOINT)]
-    if missing or extra:
-        raise ValueError(f'joint_names must hold the arm joints {list(arm_joints)} and '
-                         f'optionally {finger_joint!r} or {GRIPPER_PSEUDO_JOINT!r}; missing '
-                         f'{missing}, unknown {extra}')
-    gripper_names = [name for name in (finger_joint, GRIPPER_PSEUDO_JOINT) if name in names]
-    if len(gripper_names) > 1:
-        raise ValueError(f'name either {finger_joint!r} or {GRIPPER_PSEUDO_JOINT!r}, not both')
-    if not message.points:
-        raise ValueError('the trajectory has no points')
-    columns = [names.index(name) for name in arm_joints]
-    velocities, grippers = [], []
-    for index, point in enumerate(message.points):
-        if len(point.velocities) != len(names):
-            raise ValueError(f'point {index} has {len(point.velocities)} velocities for '
-                             f'{len(names)} joint names')
-        velocities.append(np.asarray(point.velocities, np.float64)[columns])
-        if gripper_names:
-            if len(point.positions) != len(names):
-                raise ValueError(f'point {index} has {len(point.positions)} positions for '
-                                 f'{len(names)} joint names (the gripper needs positions)')
-            value = float(point.positions[names.index(gripper_names[0])])
-            if gripper_names[0] == finger_joint and math.isfinite(value):
-                value = float(finger_to_gripper(value))
-            grippers.append(value)
-    return np.stack(velocities), (np.asarray(grippers) if gripper_names else None)

@@ -10,11 +10,13 @@ parameter names, defaults and descriptions: the node declares one ROS parameter 
 ``msg_docs/world_model_node.md`` documents every field (a test checks all three agree). The
 simulator robot node's settings (``sim_robot_config.SimRobotNodeConfig``) are built the same
 way. No rclpy here: the dataclasses are usable from scripts and tests without a ROS graph.
+The imagination fields (model, sampler, adapter, seed, arm, chunk length) are those of
+``ctrl_world_ros.rollout.settings.ImaginationSettings`` (``WorldModelNodeConfig.imagination``).
 
 Topic names: every name is a parameter; an empty name takes the name of the selected
 ``topic_preset`` ('droid': the DROID interface names, 'zed': the ZED ROS 2 wrapper's
-camera names for the three views). Camera-info topics default to the ``camera_info``
-sibling of their image topic.
+camera names for the three views; ``ctrl_world_ros.bag.topics.TOPIC_PRESETS``).
+Camera-info topics default to the ``camera_info`` sibling of their image topic.
 """
 
 from dataclasses import dataclass, field, fields, replace
@@ -29,71 +31,31 @@ from typing import Any, ClassVar, Dict, Mapping, Optional, Tuple
 
 import yaml
 
+from ctrl_world_ros.bag.topics import (  # noqa: F401 (part of this module's interface)
+    camera_info_sibling, resolve_topics, TOPIC_FIELDS, TOPIC_PRESETS, TopicNames)
+from ctrl_world_ros.robot.camera import VIEWS  # noqa: F401 (as above)
+from ctrl_world_ros.rollout.settings import (  # noqa: F401 (as above)
+    AUTO_PREFIX, check_joint_prefix, fail, IMAGINATION_CHOICES, ImaginationSettings,
+    resolve_joint_prefix, SetupError)
 
-class SetupError(RuntimeError):
-    """A node cannot start: a bad parameter value, model, simulator or initial observation."""
-
-
-VIEWS = ('exterior_1', 'exterior_2', 'wrist')
-"""Camera views, in the order of the model's views."""
 
 MODEL_CONFIG_NAMES = ('default', 'latent_default', 'svd', 'tiny')
 """World-model configuration names accepted by ``model`` (ctrl_world_ros.model.config)."""
 
 SHARED_CHOICES: Mapping[str, Tuple[str, ...]] = MappingProxyType({
     'velocity_units': ('droid', 'rad_s'),
-    'robot_model': ('fr3', 'panda'),
+    'robot_model': IMAGINATION_CHOICES['robot_model'],
     'image_encoding': ('rgb8', 'bgra8'),
     'topic_preset': ('droid', 'zed'),
 })
 """Allowed values of the fixed-set string parameters every robot node has."""
 
 CHOICES: Mapping[str, Tuple[str, ...]] = MappingProxyType({
-    'sampler_preset': ('fast', 'official', 'accurate', 'fidelity'),
-    'history_mode': ('stride', 'pose'),
-    'frame_fill': ('hold', 'interpolate'),
+    **{name: IMAGINATION_CHOICES[name] for name in ('sampler_preset', 'history_mode',
+                                                    'frame_fill')},
     **SHARED_CHOICES,
 })
 """Allowed values of the world-model node's string parameters that take one of a fixed set."""
-
-AUTO_PREFIX = 'auto'
-"""``joint_prefix`` value meaning '<robot_model>_' (e.g. 'fr3_')."""
-
-TOPIC_FIELDS = (
-    'joint_velocity_topic', 'gripper_topic', 'action_topic', 'action_chunk_topic',
-    'instruction_topic', 'exterior_1_image_topic', 'exterior_2_image_topic',
-    'wrist_image_topic', 'exterior_1_camera_info_topic', 'exterior_2_camera_info_topic',
-    'wrist_camera_info_topic', 'joint_states_topic', 'cartesian_pose_topic', 'clock_topic',
-)
-"""The topic-name fields (each '' = from ``topic_preset``)."""
-
-_DROID_TOPICS = MappingProxyType({
-    'joint_velocity_topic': '/joint_velocity_controller/commands',
-    'gripper_topic': '/gripper_controller/commands',
-    'action_topic': '/droid/action',
-    'action_chunk_topic': '/droid/action_chunk',
-    'instruction_topic': '/droid/instruction',
-    'exterior_1_image_topic': '/exterior_1/image',
-    'exterior_2_image_topic': '/exterior_2/image',
-    'wrist_image_topic': '/wrist/image',
-    'joint_states_topic': '/joint_states',
-    'cartesian_pose_topic': '/droid/cartesian_pose',
-    'clock_topic': '/clock',
-})
-
-TOPIC_PRESETS: Mapping[str, Mapping[str, str]] = MappingProxyType({
-    'droid': _DROID_TOPICS,
-    # ZED ROS 2 wrapper (zed_wrapper 4.x) names, one camera per view with camera_name =
-    # the view name: /<camera_name>/zed_node/left/image_rect_color (DROID uses the left
-    # image of every ZED). The non-camera topics keep their DROID names.
-    'zed': MappingProxyType({
-        **_DROID_TOPICS,
-        'exterior_1_image_topic': '/exterior_1/zed_node/left/image_rect_color',
-        'exterior_2_image_topic': '/exterior_2/zed_node/left/image_rect_color',
-        'wrist_image_topic': '/wrist/zed_node/left/image_rect_color',
-    }),
-})
-"""Topic names of each preset (camera-info topics are siblings of the image topics)."""
 
 
 DEFAULT_RECORD_FOLDER = '$ROS_HOME/ctrl_world_ros/episodes'
@@ -121,12 +83,6 @@ def resolve_record_folder(value: str,
     for variable in ROS_HOME_VARIABLES:
         value = value.replace(variable, str(ros_home(environ)))
     return Path(value).expanduser()
-
-
-def camera_info_sibling(image_topic: str) -> str:
-    """Return the ``camera_info`` topic beside an image topic (its last name replaced)."""
-    head, _, _ = image_topic.rpartition('/')
-    return f'{head}/camera_info' if head or image_topic.startswith('/') else 'camera_info'
 
 
 def param(default: Any, description: str) -> Any:
@@ -199,22 +155,6 @@ def shared(name: str) -> Any:
     """
     default, description = _SHARED_PARAMETERS[name]
     return param(default, description)
-
-
-@dataclass(frozen=True)
-class TopicNames:
-    """The resolved topic names of the node (presets and overrides applied)."""
-
-    joint_velocity: str
-    gripper: str
-    action: str
-    action_chunk: str
-    instruction: str
-    images: Tuple[str, str, str]
-    camera_infos: Tuple[str, str, str]
-    joint_states: str
-    cartesian_pose: str
-    clock: str
 
 
 class ParameterTable:
@@ -376,20 +316,8 @@ class RobotNodeConfig(ParameterTable):
 
     def topics(self) -> TopicNames:
         """Return every topic name, the preset filling the names left empty."""
-        preset = TOPIC_PRESETS[self.topic_preset]
-
-        def name(key: str) -> str:
-            return getattr(self, key) or preset[key]
-
-        images = tuple(name(f'{view}_image_topic') for view in VIEWS)
-        infos = tuple(getattr(self, f'{view}_camera_info_topic') or camera_info_sibling(image)
-                      for view, image in zip(VIEWS, images))
-        return TopicNames(
-            joint_velocity=name('joint_velocity_topic'), gripper=name('gripper_topic'),
-            action=name('action_topic'), action_chunk=name('action_chunk_topic'),
-            instruction=name('instruction_topic'), images=images, camera_infos=infos,
-            joint_states=name('joint_states_topic'),
-            cartesian_pose=name('cartesian_pose_topic'), clock=name('clock_topic'))
+        return resolve_topics(self.topic_preset, {name: getattr(self, name)
+                                                  for name in TOPIC_FIELDS})
 
 
 @dataclass(frozen=True)
@@ -500,21 +428,18 @@ class WorldModelNodeConfig(RobotNodeConfig):
     clock_topic: str = shared('clock_topic')
 
     def _check(self) -> None:
-        if not self.model.strip():
-            _fail('model', self.model, "a config name (e.g. 'default') or a checkpoint folder")
-        if not self.device.strip():
-            _fail('device', self.device, "a torch device such as 'cpu' or 'cuda'")
-        if not self.adapter.strip():
-            _fail('adapter', self.adapter, "an adapter spec such as 'tracking' or 'official:PATH'")
-        for name in ('torch_threads', 'steps', 'initial_frame', 'seed'):
-            if getattr(self, name) < 0:
-                _fail(name, getattr(self, name), 'an integer >= 0')
+        self.imagination()  # validates the model, sampler, adapter and seed fields
+        if self.initial_frame < 0:
+            _fail('initial_frame', self.initial_frame, 'an integer >= 0')
         if not self.sampler_step_delay_s >= 0:
             _fail('sampler_step_delay_s', self.sampler_step_delay_s, 'a delay >= 0 s')
-        if self.guidance != 0.0 and self.guidance < 1.0:
-            _fail('guidance', self.guidance, "0 (the preset's) or a weight >= 1")
         self._check_images()
         self._check_initial_observation()
+
+    def imagination(self) -> ImaginationSettings:
+        """Return the imagination settings of these parameters (the same fields)."""
+        return ImaginationSettings(**{item.name: getattr(self, item.name)
+                                      for item in fields(ImaginationSettings)})
 
     def _check_images(self) -> None:
         sizes = (self.output_height, self.output_width)
@@ -571,25 +496,7 @@ def parameters_markdown() -> str:
     return WorldModelNodeConfig.parameters_markdown()
 
 
-def fail(name: str, value: Any, expected: str) -> None:
-    """Raise the ValueError of a bad parameter value (quoting the value)."""
-    raise ValueError(f'parameter {name} must be {expected}, got {value!r}')
-
-
 _fail = fail
-
-
-def check_joint_prefix(prefix: str) -> None:
-    """Refuse a joint prefix other than 'auto', '' or letters, digits and underscores."""
-    if prefix != AUTO_PREFIX and prefix and not (
-            prefix.replace('_', 'a').isalnum() and not prefix[0].isdigit()):
-        fail('joint_prefix', prefix,
-             "'auto', '' or letters, digits and underscores (e.g. 'panda_')")
-
-
-def resolve_joint_prefix(robot_model: str, prefix: str) -> str:
-    """Return the joint prefix with 'auto' resolved to '<robot_model>_'."""
-    return f'{robot_model}_' if prefix == AUTO_PREFIX else prefix
 
 
 def _coerce(name: str, kind: Any, value: Any) -> Any:
