@@ -39,12 +39,13 @@ class CompositePredictor:
         steps: Euler steps per chunk.
         description: the arm (link names and URDF for the masks).
         grasp_memory: let the memory under the grasp point follow the gripper.
+        hard_mixture: each pixel takes its most likely candidate alone (no blends).
 
     """
 
     def __init__(self, model: CompositeWorldModel, steps: int = 2,
                  description: RobotDescription = RobotDescription(),
-                 grasp_memory: bool = True) -> None:
+                 grasp_memory: bool = True, hard_mixture: bool = False) -> None:
         """Build the arm renderer and the geometry builder once."""
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ValueError(f'steps must be a positive int, got {steps!r}')
@@ -59,6 +60,7 @@ class CompositePredictor:
         self._valid: Optional[np.ndarray] = None
         self._warned = False
         self._grasp_memory = bool(grasp_memory)
+        self._hard = bool(hard_mixture)
 
     @property
     def calibrated(self) -> bool:
@@ -113,7 +115,7 @@ class CompositePredictor:
         valid = self._valid if self._rig is not None else np.zeros_like(self._valid)
         inputs = model.prepare(current[None], [geometry], self._background[None], valid[None],
                                poses[:1], poses[None, 1:])
-        frames = model.sample(inputs, self._steps, generator, should_stop)
+        frames = model.sample(inputs, self._steps, generator, should_stop, hard=self._hard)
         images = unstack_views(frames[0], model.config.num_views)
         if self._rig is not None:
             self._remember(images[:valid_frames], geometry.occupied_future[:valid_frames])

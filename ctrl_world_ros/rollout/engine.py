@@ -47,6 +47,8 @@ class ImaginationConfig:
             latent models use ``sampler``).
         grasp_memory: a compositing model's background memory under the grasp point
             follows the gripper (forgotten on grasping, taken on releasing).
+        hard_mixture: a compositing model gives each pixel its most likely candidate
+            alone (no blend of two candidates).
 
     """
 
@@ -58,6 +60,7 @@ class ImaginationConfig:
     memory_capacity: int = 512
     composite_steps: int = 2
     grasp_memory: bool = True
+    hard_mixture: bool = False
 
     def __post_init__(self):
         if self.memory_capacity < 2:
@@ -126,7 +129,8 @@ class ImaginationEngine:
         config = config or ImaginationConfig()
         model_config = model.config
         self._composite = (CompositePredictor(model, config.composite_steps,
-                                              kinematics.description, config.grasp_memory)
+                                              kinematics.description, config.grasp_memory,
+                                              config.hard_mixture)
                            if isinstance(model, CompositeWorldModel) else None)
         if self._composite is None and config.history.num_frames != model_config.num_history:
             raise ValueError(f'history selects {config.history.num_frames} frames, the model '

@@ -327,7 +327,7 @@ class CompositeWorldModel(nn.Module):
         return self.network.condition(torch.cat(parts, dim=1))
 
     def denoise(self, noisy: torch.Tensor, sigma: torch.Tensor, inputs: ChunkInputs,
-                return_weights: bool = False, conditioned=None):
+                return_weights: bool = False, conditioned=None, hard: bool = False):
         """Return the denoised future frames x0 [B, F, 3, VH, W] of ``noisy`` at ``sigma``.
 
         Args:
@@ -337,6 +337,8 @@ class CompositeWorldModel(nn.Module):
             return_weights: also return the candidate weights [B, F, K, VH, W]
                 (``config.candidates`` order).
             conditioned: :meth:`condition` of ``inputs`` when already computed.
+            hard: each pixel takes its most likely candidate alone (no blend of two
+                candidates' pixels; for sampling).
 
         """
         cfg = self.config
@@ -366,6 +368,9 @@ class CompositeWorldModel(nn.Module):
             columns.append(torch.where(arm_valid > 0.5, logits[:, 4:5], blocked))
             sources.append(self._per_frame(inputs.arm))
         weights = torch.softmax(torch.cat(columns, dim=1), dim=1)
+        if hard:
+            weights = torch.nn.functional.one_hot(weights.argmax(dim=1), len(sources)).movedim(
+                -1, 1).to(weights.dtype)
         mixed = sum(weights[:, k:k + 1] * source for k, source in enumerate(sources))
         change = self._per_frame(inputs.change)
         x0 = torch.where(change > 0.5, mixed, static).reshape(noisy.shape)
@@ -418,11 +423,12 @@ class CompositeWorldModel(nn.Module):
 
     @torch.no_grad()
     def sample(self, inputs: ChunkInputs, steps: int, generator: torch.Generator,
-               should_stop: StopCheck = None) -> torch.Tensor:
+               should_stop: StopCheck = None, hard: bool = False) -> torch.Tensor:
         """Sample the future frames [B, F, 3, VH, W] in [-1, 1] with Euler steps.
 
         The initial noise is drawn once per chunk on ``generator`` and shared by its frames;
-        ``should_stop`` is polled before every step (:class:`PredictionCancelled`).
+        ``should_stop`` is polled before every step (:class:`PredictionCancelled`); with
+        ``hard`` the last step gives each pixel its most likely candidate alone.
         """
         cfg = self.config
         shape = (inputs.batch, 1, 3, cfg.stacked_height, cfg.view_width)
@@ -438,7 +444,8 @@ class CompositeWorldModel(nn.Module):
         for i in range(steps):
             check_stop(should_stop)
             sigma = torch.full((inputs.batch,), float(sigmas[i]), device=self.device)
-            x0 = self.denoise(x, sigma, inputs, conditioned=conditioned)
+            x0 = self.denoise(x, sigma, inputs, conditioned=conditioned,
+                              hard=hard and i == steps - 1)
             if float(sigmas[i + 1]) > 0.0:
                 x = x0 + (sigmas[i + 1] / sigmas[i]) * (x - x0)
         return torch.where(inputs.change > 0.5, x0.clamp(-1.0, 1.0), inputs.static)
