@@ -7,7 +7,7 @@ newest checkpoint)::
     frames/               frame cache (data.frame_cache)
     vae/                  checkpoint after the VAE stage (or the initial model)
     vae_metrics.jsonl     VAE training log
-    latents.safetensors   latent cache (data.latent_cache)
+    latents.safetensors   latent cache (training.latent_cache)
     diffusion/            trainer output (training.trainer), diffusion/final is the result
 
 Under ``torchrun`` rank 0 runs the cache and VAE stages while the other ranks wait.
@@ -23,10 +23,10 @@ import torch.distributed as dist
 
 from ctrl_world_ros.data.episode_frames import find_episodes
 from ctrl_world_ros.data.frame_cache import build_frame_cache, load_frame_cache
-from ctrl_world_ros.data.latent_cache import build_latent_cache, load_latent_cache, vae_hash
 from ctrl_world_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from ctrl_world_ros.model.config import get_config
 from ctrl_world_ros.model.world_model import CtrlWorldModel
+from ctrl_world_ros.training.latent_cache import build_latent_cache, load_latent_cache, vae_hash
 from ctrl_world_ros.training.recipes import Recipe
 from ctrl_world_ros.training.trainer import init_distributed, train_world_model
 from ctrl_world_ros.training.vae import train_vae

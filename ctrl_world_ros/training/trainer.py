@@ -30,12 +30,12 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from ctrl_world_ros.data.latent_cache import LatentCache
 from ctrl_world_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from ctrl_world_ros.model.sampler import get_sampler_preset
 from ctrl_world_ros.model.world_model import CtrlWorldModel
 from ctrl_world_ros.rollout.history import HistoryConfig
 from ctrl_world_ros.rollout.predictor import predict_future_latents
+from ctrl_world_ros.training.latent_cache import LatentCache
 from ctrl_world_ros.training.vae import learning_rate_at
 from ctrl_world_ros.training.windows import valid_currents, window_frames
 

@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from ctrl_world_ros.cli.main import main
-from ctrl_world_ros.data.latent_cache import build_latent_cache, load_latent_cache
 from ctrl_world_ros.model.checkpoint import load_checkpoint, read_metadata, save_checkpoint
 from ctrl_world_ros.model.config import get_config
 from ctrl_world_ros.model.world_model import CtrlWorldModel
+from ctrl_world_ros.training.latent_cache import build_latent_cache, load_latent_cache
 from ctrl_world_ros.training.pipeline import initial_model
 from ctrl_world_ros.training.recipes import get_recipe
 from ctrl_world_ros.training.trainer import (

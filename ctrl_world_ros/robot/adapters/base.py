@@ -6,7 +6,8 @@ it returns the measured joints one control step after each command (steps 1..N).
 """
 
 import abc
-from typing import Tuple
+from pathlib import Path
+from typing import Protocol, Tuple
 
 import numpy as np
 
@@ -55,6 +56,26 @@ def check_inputs(q0: np.ndarray, velocities: np.ndarray) -> Tuple[np.ndarray, np
     if not batched:
         q0, velocities = q0[None], velocities[None]
     return q0, velocities, batched
+
+
+class RecordedEpisode(Protocol):
+    """A recorded 15 Hz episode (T control steps), as the adapters are fitted and scored on.
+
+    ``ctrl_world_ros.data.droid_annotation.DroidEpisode`` is one; the adapters read only
+    these fields (arrays as documented there).
+    """
+
+    path: Path
+    episode_id: int
+    joint_position: np.ndarray
+    cartesian_position: np.ndarray
+    gripper_position: np.ndarray
+    joint_velocity: np.ndarray
+    gripper_action: np.ndarray
+
+    @property
+    def num_steps(self) -> int:
+        """Return the number of 15 Hz control steps T."""
 
 
 class JointVelocityAdapter(abc.ABC):

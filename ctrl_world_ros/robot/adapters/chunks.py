@@ -10,9 +10,8 @@ from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
-from ctrl_world_ros.data.droid_annotation import DroidEpisode
 from ctrl_world_ros.robot.actions import ARM_DOF
-from ctrl_world_ros.robot.adapters.base import CHUNK_STEPS
+from ctrl_world_ros.robot.adapters.base import CHUNK_STEPS, RecordedEpisode
 
 EVAL_STRIDE = 5
 """Start-step stride of the evaluation chunks (every 5th step, as Ctrl-World)."""
@@ -79,7 +78,7 @@ def concatenate_chunks(sets: Sequence[ChunkSet]) -> ChunkSet:
                       for f in ('q0', 'velocities', 'targets', 'episode', 'start')))
 
 
-def extract_chunks(episodes: Sequence[DroidEpisode], stride: int = EVAL_STRIDE,
+def extract_chunks(episodes: Sequence[RecordedEpisode], stride: int = EVAL_STRIDE,
                    horizon: int = CHUNK_STEPS,
                    ranges: Optional[Sequence[Tuple[int, int]]] = None) -> ChunkSet:
     """Cut chunks from episodes (see module doc).
@@ -118,7 +117,7 @@ def extract_chunks(episodes: Sequence[DroidEpisode], stride: int = EVAL_STRIDE,
                     np.array(epi, dtype=np.int64), np.array(first_steps, dtype=np.int64))
 
 
-def holdout_split(episodes: Sequence[DroidEpisode], fraction: float,
+def holdout_split(episodes: Sequence[RecordedEpisode], fraction: float,
                   train_stride: int = 1,
                   horizon: int = CHUNK_STEPS) -> Tuple[ChunkSet, ChunkSet]:
     """Split each episode in time: fit chunks from its head, held-out from its tail.

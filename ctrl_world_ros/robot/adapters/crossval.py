@@ -17,8 +17,7 @@ from typing import (Callable, ClassVar, Dict, List, Mapping, MutableMapping, Opt
 
 import numpy as np
 
-from ctrl_world_ros.data.droid_annotation import DroidEpisode
-from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
+from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter, RecordedEpisode
 from ctrl_world_ros.robot.adapters.chunks import extract_chunks
 from ctrl_world_ros.robot.adapters.evaluation import score_adapter
 from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, gripper_chunks,
@@ -29,7 +28,7 @@ from ctrl_world_ros.robot.adapters.tracking import (fit_tracking_structure, Trac
                                                     TrackingFitConfig)
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
 
-Fitter = Callable[[Sequence[DroidEpisode], MutableMapping[str, object]], JointVelocityAdapter]
+Fitter = Callable[[Sequence[RecordedEpisode], MutableMapping[str, object]], JointVelocityAdapter]
 """Fits an adapter on a fold's training episodes; the mapping is a per-fold cache that
 fitters may share (a residual MLP reuses the fold's tracking fit)."""
 
@@ -37,7 +36,7 @@ FoldCallback = Callable[[dict], None]
 """Called with each fold's report as soon as it is complete."""
 
 
-def cross_validate(episodes: Sequence[DroidEpisode],
+def cross_validate(episodes: Sequence[RecordedEpisode],
                    fixed: Mapping[str, JointVelocityAdapter],
                    fitters: Mapping[str, Fitter],
                    on_fold: Optional[FoldCallback] = None,
@@ -185,7 +184,7 @@ def refit_fitters(names: Sequence[str], budget: RefitBudget = RefitBudget()
         impedance_fit = ImpedanceFitConfig(
             max_iterations=budget.max_iterations or ImpedanceFitConfig.max_iterations)
 
-        def impedance(train: Sequence[DroidEpisode], cache: MutableMapping[str, object]):
+        def impedance(train: Sequence[RecordedEpisode], cache: MutableMapping[str, object]):
             return fit_impedance(train, impedance_structure, impedance_fit)
 
         fitters['impedance'] = impedance
@@ -194,7 +193,7 @@ def refit_fitters(names: Sequence[str], budget: RefitBudget = RefitBudget()
         tracking_fit = TrackingFitConfig(
             max_iterations=budget.max_iterations or TrackingFitConfig.max_iterations)
 
-        def tracking(train: Sequence[DroidEpisode], cache: MutableMapping[str, object]):
+        def tracking(train: Sequence[RecordedEpisode], cache: MutableMapping[str, object]):
             if 'tracking' not in cache:
                 cache['tracking'] = fit_tracking_structure(train, tracking_structure,
                                                            tracking_fit)
@@ -206,7 +205,7 @@ def refit_fitters(names: Sequence[str], budget: RefitBudget = RefitBudget()
         train_config = MLPTrainConfig(epochs=budget.epochs or MLPTrainConfig.epochs,
                                       seed=budget.seed, holdout_fraction=0.0, progress=False)
 
-        def mlp(train: Sequence[DroidEpisode], cache: MutableMapping[str, object]):
+        def mlp(train: Sequence[RecordedEpisode], cache: MutableMapping[str, object]):
             return train_mlp(train, MLPConfig(), train_config, tracking(train, cache))
 
         fitters['mlp'] = mlp

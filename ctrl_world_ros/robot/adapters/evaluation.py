@@ -13,8 +13,7 @@ from typing import Dict, Mapping, Optional, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ctrl_world_ros.data.droid_annotation import DroidEpisode
-from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
+from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter, RecordedEpisode
 from ctrl_world_ros.robot.adapters.chunks import ChunkSet, extract_chunks
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
 
@@ -79,7 +78,7 @@ def score_adapter(adapter: JointVelocityAdapter, chunks: ChunkSet,
     return AdapterScore(joint_mae_rad=joint, ee_position_mae_m=ee)
 
 
-def fk_consistency(episodes: Sequence[DroidEpisode],
+def fk_consistency(episodes: Sequence[RecordedEpisode],
                    fk: Optional[ForwardKinematics] = None) -> FkConsistency:
     """Compare FK of the measured joints with the recorded ``cartesian_position``.
 
@@ -99,7 +98,7 @@ def fk_consistency(episodes: Sequence[DroidEpisode],
     return FkConsistency(max_position_error_m=position, max_rotation_error_rad=rotation)
 
 
-def evaluate_adapters(episodes: Sequence[DroidEpisode],
+def evaluate_adapters(episodes: Sequence[RecordedEpisode],
                       adapters: Mapping[str, JointVelocityAdapter],
                       fk: Optional[ForwardKinematics] = None) -> Dict[str, object]:
     """Build the report of ``ctrl-world adapter eval``: FK check and adapter scores.

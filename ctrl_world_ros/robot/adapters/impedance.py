@@ -50,10 +50,10 @@ from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
-from ctrl_world_ros.data.droid_annotation import DroidEpisode
 from ctrl_world_ros.robot.actions import (ARM_DOF, CONTROL_HZ, MAX_JOINT_DELTA_RAD,
                                           normalize_joint_velocity)
-from ctrl_world_ros.robot.adapters.base import CHUNK_STEPS, JointVelocityAdapter
+from ctrl_world_ros.robot.adapters.base import (
+    CHUNK_STEPS, JointVelocityAdapter, RecordedEpisode)
 from ctrl_world_ros.robot.adapters.chunks import ChunkSet, extract_chunks
 from ctrl_world_ros.robot.adapters.tracking import flange_frame, FlangeFrame
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
@@ -158,7 +158,7 @@ class GripperModel:
         return out
 
     @classmethod
-    def fit(cls, episodes: Sequence[DroidEpisode]) -> 'GripperModel':
+    def fit(cls, episodes: Sequence[RecordedEpisode]) -> 'GripperModel':
         """Choose delay, gain and rate on a grid by the chunks' gripper MAE.
 
         Raises:
@@ -174,7 +174,7 @@ class GripperModel:
         return candidates[int(np.argmin(errors))]
 
 
-def gripper_chunks(episodes: Sequence[DroidEpisode], stride: int = 5,
+def gripper_chunks(episodes: Sequence[RecordedEpisode], stride: int = 5,
                    horizon: int = CHUNK_STEPS) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Gripper chunks as :func:`extract_chunks` cuts joint chunks.
 
@@ -573,7 +573,7 @@ class ImpedanceAdapter(JointVelocityAdapter):
         return cls.from_json(data, str(path))
 
     @classmethod
-    def fit(cls, episodes: Sequence[DroidEpisode], config: ImpedanceConfig = ImpedanceConfig(),
+    def fit(cls, episodes: Sequence[RecordedEpisode], config: ImpedanceConfig = ImpedanceConfig(),
             fit: ImpedanceFitConfig = ImpedanceFitConfig()) -> 'ImpedanceAdapter':
         """Fit on DROID episodes; see :func:`fit_impedance`."""
         return fit_impedance(episodes, config, fit)
@@ -679,7 +679,7 @@ def fit_impedance_chunks(chunks: ChunkSet, config: ImpedanceConfig = ImpedanceCo
     return model.eval()
 
 
-def fit_impedance(episodes: Sequence[DroidEpisode], config: ImpedanceConfig = ImpedanceConfig(),
+def fit_impedance(episodes: Sequence[RecordedEpisode], config: ImpedanceConfig = ImpedanceConfig(),
                   fit: ImpedanceFitConfig = ImpedanceFitConfig()) -> ImpedanceAdapter:
     """Fit an impedance adapter on DROID episodes (chunks every ``fit.stride`` steps).
 

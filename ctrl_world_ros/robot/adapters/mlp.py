@@ -28,9 +28,8 @@ from safetensors.torch import load_file, save_file
 import torch
 import tqdm
 
-from ctrl_world_ros.data.droid_annotation import DroidEpisode
 from ctrl_world_ros.robot.actions import ARM_DOF
-from ctrl_world_ros.robot.adapters.base import CHUNK_STEPS, ChunkedAdapter
+from ctrl_world_ros.robot.adapters.base import CHUNK_STEPS, ChunkedAdapter, RecordedEpisode
 from ctrl_world_ros.robot.adapters.chunks import (ChunkSet, concatenate_chunks,
                                                   extract_chunks, holdout_split)
 from ctrl_world_ros.robot.adapters.evaluation import joint_mae
@@ -343,7 +342,7 @@ def _train(chunks: ChunkSet, config: MLPConfig, train: MLPTrainConfig,
     return MLPAdapter(module.eval(), tracking)
 
 
-def train_mlp(episodes: Sequence[DroidEpisode], config: MLPConfig = MLPConfig(),
+def train_mlp(episodes: Sequence[RecordedEpisode], config: MLPConfig = MLPConfig(),
               train: MLPTrainConfig = MLPTrainConfig(),
               tracking: Optional[TrackingAdapter] = None,
               heldout_tracking: Optional[TrackingAdapter] = None) -> MLPAdapter:

@@ -30,9 +30,9 @@ from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
-from ctrl_world_ros.data.droid_annotation import DroidEpisode
 from ctrl_world_ros.robot.actions import ARM_DOF
-from ctrl_world_ros.robot.adapters.base import CHUNK_STEPS, JointVelocityAdapter
+from ctrl_world_ros.robot.adapters.base import (
+    CHUNK_STEPS, JointVelocityAdapter, RecordedEpisode)
 from ctrl_world_ros.robot.adapters.chunks import ChunkSet, extract_chunks, holdout_split
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
 
@@ -406,7 +406,7 @@ class TrackingAdapter(JointVelocityAdapter):
         return cls.from_json(data, str(path))
 
     @classmethod
-    def fit(cls, episodes: Sequence[DroidEpisode],
+    def fit(cls, episodes: Sequence[RecordedEpisode],
             config: TrackingFitConfig = TrackingFitConfig()) -> 'TrackingAdapter':
         """Fit on DROID episodes; see :func:`fit_tracking`."""
         return fit_tracking(episodes, config)
@@ -457,7 +457,7 @@ def _mae(model: TrackingModel, data: _Prepared) -> float:
     return float(torch.mean(torch.abs(positions - data.targets)))
 
 
-def _heldout_scores(episodes: Sequence[DroidEpisode], config: TrackingFitConfig,
+def _heldout_scores(episodes: Sequence[RecordedEpisode], config: TrackingFitConfig,
                     fk: ForwardKinematics) -> List[float]:
     """Held-out joint MAE (rad) of each candidate, pooled over the held-out chunks."""
     if config.selection == 'episodes':
@@ -485,7 +485,7 @@ def _heldout_scores(episodes: Sequence[DroidEpisode], config: TrackingFitConfig,
     return scores
 
 
-def fit_tracking_with_holdout(episodes: Sequence[DroidEpisode],
+def fit_tracking_with_holdout(episodes: Sequence[RecordedEpisode],
                               config: TrackingFitConfig = TrackingFitConfig()
                               ) -> Tuple[TrackingAdapter, TrackingAdapter]:
     """Fit a tracking adapter; also return the selected structure fit on episode heads.
@@ -524,7 +524,7 @@ def fit_tracking_with_holdout(episodes: Sequence[DroidEpisode],
     return TrackingAdapter(model, metadata, fk), fit_tracking_heads(episodes, best, config)
 
 
-def fit_tracking_heads(episodes: Sequence[DroidEpisode], structure: TrackingConfig,
+def fit_tracking_heads(episodes: Sequence[RecordedEpisode], structure: TrackingConfig,
                        config: TrackingFitConfig = TrackingFitConfig()) -> TrackingAdapter:
     """Fit ``structure`` on the first 1 - ``holdout_fraction`` of each episode only.
 
@@ -544,7 +544,7 @@ def fit_tracking_heads(episodes: Sequence[DroidEpisode], structure: TrackingConf
                                    'holdout_fraction': config.holdout_fraction}, fk)
 
 
-def fit_tracking(episodes: Sequence[DroidEpisode],
+def fit_tracking(episodes: Sequence[RecordedEpisode],
                  config: TrackingFitConfig = TrackingFitConfig()) -> TrackingAdapter:
     """Fit a tracking adapter on DROID episodes (see :func:`fit_tracking_with_holdout`).
 
@@ -555,7 +555,7 @@ def fit_tracking(episodes: Sequence[DroidEpisode],
     return fit_tracking_with_holdout(episodes, config)[0]
 
 
-def fit_tracking_structure(episodes: Sequence[DroidEpisode], structure: TrackingConfig,
+def fit_tracking_structure(episodes: Sequence[RecordedEpisode], structure: TrackingConfig,
                            config: TrackingFitConfig = TrackingFitConfig()
                            ) -> TrackingAdapter:
     """Fit one given ``structure`` on all chunks (every start step), no selection.
