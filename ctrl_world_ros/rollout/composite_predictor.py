@@ -6,7 +6,7 @@ memory (newest unoccluded pixel of every frame so far, updated with each publish
 frame: pose-conditioned retrieval through the arm's FK-rendered occupancy), then a few
 Euler steps of the model.
 
-With ``grasp_memory`` the memory under the grasp point follows the gripper: when it
+With the config's ``grasp_memory`` the memory under the grasp point follows the gripper: when it
 closes the remembered pixels there are forgotten (the object may leave with the hand;
 the model then sees the surroundings inpainted), when it opens they are taken from the
 frame of the release (what the hand lets go stays where it was put). Without a
@@ -38,14 +38,14 @@ class CompositePredictor:
         model: the model (eval mode).
         steps: Euler steps per chunk.
         description: the arm (link names and URDF for the masks).
-        grasp_memory: let the memory under the grasp point follow the gripper.
-        hard_mixture: each pixel takes its most likely candidate alone (no blends).
+        grasp_memory: let the memory under the grasp point follow the gripper (default:
+            the model config's).
 
     """
 
     def __init__(self, model: CompositeWorldModel, steps: int = 2,
                  description: RobotDescription = RobotDescription(),
-                 grasp_memory: bool = True, hard_mixture: bool = False) -> None:
+                 grasp_memory: Optional[bool] = None) -> None:
         """Build the arm renderer and the geometry builder once."""
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ValueError(f'steps must be a positive int, got {steps!r}')
@@ -59,8 +59,7 @@ class CompositePredictor:
         self._background: Optional[np.ndarray] = None
         self._valid: Optional[np.ndarray] = None
         self._warned = False
-        self._grasp_memory = bool(grasp_memory)
-        self._hard = bool(hard_mixture)
+        self._grasp_memory = cfg.grasp_memory if grasp_memory is None else bool(grasp_memory)
 
     @property
     def calibrated(self) -> bool:
@@ -115,7 +114,8 @@ class CompositePredictor:
         valid = self._valid if self._rig is not None else np.zeros_like(self._valid)
         inputs = model.prepare(current[None], [geometry], self._background[None], valid[None],
                                poses[:1], poses[None, 1:])
-        frames = model.sample(inputs, self._steps, generator, should_stop, hard=self._hard)
+        frames = model.sample(inputs, self._steps, generator, should_stop,
+                              hard=model.config.hard_mixture)
         images = unstack_views(frames[0], model.config.num_views)
         if self._rig is not None:
             self._remember(images[:valid_frames], geometry.occupied_future[:valid_frames])

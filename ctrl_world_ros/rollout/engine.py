@@ -45,10 +45,6 @@ class ImaginationConfig:
         memory_capacity: frames kept for history selection (the first is pinned).
         composite_steps: Euler steps per chunk of a compositing model (its sampler; the
             latent models use ``sampler``).
-        grasp_memory: a compositing model's background memory under the grasp point
-            follows the gripper (forgotten on grasping, taken on releasing).
-        hard_mixture: a compositing model gives each pixel its most likely candidate
-            alone (no blend of two candidates).
 
     """
 
@@ -59,8 +55,6 @@ class ImaginationConfig:
     frame_fill: str = 'hold'
     memory_capacity: int = 512
     composite_steps: int = 2
-    grasp_memory: bool = True
-    hard_mixture: bool = False
 
     def __post_init__(self):
         if self.memory_capacity < 2:
@@ -129,8 +123,7 @@ class ImaginationEngine:
         config = config or ImaginationConfig()
         model_config = model.config
         self._composite = (CompositePredictor(model, config.composite_steps,
-                                              kinematics.description, config.grasp_memory,
-                                              config.hard_mixture)
+                                              kinematics.description)
                            if isinstance(model, CompositeWorldModel) else None)
         if self._composite is None and config.history.num_frames != model_config.num_history:
             raise ValueError(f'history selects {config.history.num_frames} frames, the model '

@@ -178,9 +178,11 @@ def test_reset_pose_masks_cover_the_flange_pixel(start):
 
 def test_a_config_written_before_the_arm_candidate_loads_without_it(tiny):
     data = tiny.config.to_dict()
-    del data['use_arm_warp'], data['inpaint_memory']
+    for key in ('use_arm_warp', 'inpaint_memory', 'grasp_memory', 'hard_mixture'):
+        del data[key]
     legacy = CompositeConfig.from_dict(data)
-    assert not legacy.use_arm_warp and not legacy.inpaint_memory
+    assert not (legacy.use_arm_warp or legacy.inpaint_memory or legacy.grasp_memory
+                or legacy.hard_mixture)
     assert legacy.candidates == ('static', 'carried', 'memory', 'generated')
     assert tiny.config.candidates[-1] == 'arm'
     old = CompositeWorldModel(legacy)

@@ -14,7 +14,9 @@ CANDIDATES = ('static', 'carried', 'memory', 'generated')
 """The per-pixel candidates every compositing model has, in logit order."""
 ARM_CANDIDATE = 'arm'
 """The fifth candidate (``use_arm_warp``): the current arm moved link by link."""
-_LEGACY = types.MappingProxyType({'use_arm_warp': False, 'inpaint_memory': False})
+_LEGACY = types.MappingProxyType({
+    'use_arm_warp': False, 'inpaint_memory': False, 'grasp_memory': False,
+    'hard_mixture': False})
 """Values of fields added later, for config.json files written before them."""
 
 
@@ -39,7 +41,8 @@ class CompositeConfig:
         token_dim: width of the per-frame conditioning vector (pose token + noise level).
         attention_heads: heads of the self-attention at the coarsest level.
         sigma_data: EDM data standard deviation (pixels in [-1, 1]).
-        train_p_mean: mean of ln(sigma) in training.
+        train_p_mean: mean of ln(sigma) in training (high: the candidates are chosen
+            at the first, noisiest sampling step, where the noisy target tells little).
         train_p_std: std of ln(sigma) in training.
         sigma_min: smallest sampling noise level.
         sigma_max: largest sampling noise level.
@@ -55,6 +58,11 @@ class CompositeConfig:
         inpaint_memory: where the background memory has never seen a pixel (behind the
             arm since the first frame), offer the current frame inpainted there (OpenCV
             Telea) instead of nothing.
+        grasp_memory: in imagination the memory under the grasp point follows the
+            gripper: forgotten when it closes (the object may leave with the hand), taken
+            from the release frame when it opens (what it lets go stays there).
+        hard_mixture: at sampling each pixel takes its most likely candidate alone (no
+            blend of two candidates' pixels); training always blends.
         pose_low: lower bound of the pose normalisation (xyz m, euler rad, gripper).
         pose_high: upper bound of the pose normalisation.
 
@@ -72,8 +80,8 @@ class CompositeConfig:
     token_dim: int = 128
     attention_heads: int = 4
     sigma_data: float = 0.5
-    train_p_mean: float = -0.4
-    train_p_std: float = 1.2
+    train_p_mean: float = 1.0
+    train_p_std: float = 1.0
     sigma_min: float = 0.02
     sigma_max: float = 5.0
     change_dilation: int = 2
@@ -83,6 +91,8 @@ class CompositeConfig:
     use_masks: bool = True
     use_arm_warp: bool = True
     inpaint_memory: bool = True
+    grasp_memory: bool = True
+    hard_mixture: bool = True
     pose_low: Tuple[float, ...] = (0.2, -0.6, -0.05, -math.pi, -math.pi, -math.pi, 0.0)
     pose_high: Tuple[float, ...] = (0.9, 0.6, 0.8, math.pi, math.pi, math.pi, 1.0)
 
@@ -118,7 +128,7 @@ class CompositeConfig:
                 self.change_dilation, int) or not 0 <= self.change_dilation <= 16:
             _fail('change_dilation', self.change_dilation, 'an int in [0, 16]')
         for name in ('use_memory', 'use_carried', 'use_masks', 'use_arm_warp',
-                     'inpaint_memory'):
+                     'inpaint_memory', 'grasp_memory', 'hard_mixture'):
             if not isinstance(getattr(self, name), bool):
                 _fail(name, getattr(self, name), 'a bool')
         if len(self.pose_low) != 7 or len(self.pose_high) != 7 or not all(
@@ -185,6 +195,8 @@ _REGISTRY: Mapping[str, Callable[[], CompositeConfig]] = types.MappingProxyType(
     'default_no_arm_masks': _ablation('default_no_arm_masks', use_masks=False),
     'default_no_arm_warp': _ablation('default_no_arm_warp', use_arm_warp=False),
     'default_no_inpainting': _ablation('default_no_inpainting', inpaint_memory=False),
+    'default_no_grasp_memory': _ablation('default_no_grasp_memory', grasp_memory=False),
+    'default_soft_mixture': _ablation('default_soft_mixture', hard_mixture=False),
 })
 
 
