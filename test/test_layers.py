@@ -44,16 +44,8 @@ Strict: a new violation fails, and so does one of these once it is gone (remove 
 The launcher reads the node parameter tables, which still live in ``ros/``.
 """
 
-PENDING_MUJOCO = frozenset({
-    'ctrl_world_ros.evaluation.image_judge', 'ctrl_world_ros.evaluation.persistence',
-    'ctrl_world_ros.evaluation.policy_eval', 'ctrl_world_ros.evaluation.quality',
-    'ctrl_world_ros.evaluation.report', 'ctrl_world_ros.policies.bc',
-    'ctrl_world_ros.policies.blob_features', 'ctrl_world_ros.policies.motion',
-    'ctrl_world_ros.policies.perception', 'ctrl_world_ros.policies.referring',
-    'ctrl_world_ros.policies.scripted',
-})
-"""Modules that still load MuJoCo (issue 16: the simulator's vocabulary of colours, tasks
-and tracking calibration is to move to a mujoco-free module). Strict, as above."""
+PENDING_MUJOCO: frozenset = frozenset()
+"""Modules that still load MuJoCo. Strict, as above."""
 
 
 def modules() -> Iterator[Tuple[Path, Tuple[str, ...]]]:

@@ -43,8 +43,8 @@ from ctrl_world_ros.policies.perception import (
 from ctrl_world_ros.policies.referring import (
     find_blocks, locate_target, match_blocks, resolve_target)
 from ctrl_world_ros.robot.description import DROID_RESET_POSE
-from ctrl_world_ros.sim.scene import BLOCK_COLORS, SceneSpec
 from ctrl_world_ros.sim.tasks import MOVED_THRESHOLD, SIDES, SIZES
+from ctrl_world_ros.sim.vocabulary import BLOCK_COLORS, SceneSpec
 
 _SCENE = SceneSpec()
 

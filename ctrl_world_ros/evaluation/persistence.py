@@ -18,7 +18,7 @@ import numpy as np
 
 from ctrl_world_ros.policies.perception import (
     color_mask, find_blobs, SegmentationConfig, to_hsv)
-from ctrl_world_ros.sim.scene import BLOCK_COLORS, NOVEL_BLOCK_COLORS
+from ctrl_world_ros.sim.vocabulary import BLOCK_COLORS, NOVEL_BLOCK_COLORS
 
 PERSISTENCE_COLORS = BLOCK_COLORS + NOVEL_BLOCK_COLORS
 

@@ -21,7 +21,7 @@ import json
 from pathlib import Path
 import sys
 import time
-from typing import Callable, Dict, List, Mapping, Optional, Tuple, Union
+from typing import Callable, Dict, List, Mapping, Optional, Tuple, TYPE_CHECKING, Union
 
 import cv2
 import numpy as np
@@ -43,9 +43,10 @@ from ctrl_world_ros.rollout.initial_observation import InitialObservation
 from ctrl_world_ros.rollout.replay import ImaginedStepWriter, step_time_ns
 from ctrl_world_ros.rollout.session import build_engine, load_world_model
 from ctrl_world_ros.rollout.settings import ImaginationSettings
-from ctrl_world_ros.sim.dataset import SimObservationWriter
-from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
 from ctrl_world_ros.sim.tasks import TASKS
+
+if TYPE_CHECKING:
+    from ctrl_world_ros.sim.env import DroidSimEnv
 
 PathLike = Union[str, Path]
 RESULTS_FILE = 'results.jsonl'
@@ -257,7 +258,7 @@ class Prelude:
     steps: int
 
 
-def run_sim_episode(env: DroidSimEnv, trial: Trial, config: PolicyEvalConfig,
+def run_sim_episode(env: 'DroidSimEnv', trial: Trial, config: PolicyEvalConfig,
                     path: Optional[Path], instruction: Optional[str] = None,
                     prelude: Optional[Prelude] = None,
                     extra: Optional[Mapping[str, object]] = None) -> Tuple[EpisodeResult, dict]:
@@ -268,6 +269,10 @@ def run_sim_episode(env: DroidSimEnv, trial: Trial, config: PolicyEvalConfig,
     ``extra`` holds 'instruction' (the task's), 'calibration', 'start' (the scene's first
     observation) and 'policy_start_step'.
     """
+    # The simulator (MuJoCo, the 'sim' extra) is imported where an episode runs in it, so
+    # that importing this module needs no MuJoCo.
+    from ctrl_world_ros.sim.dataset import SimObservationWriter
+
     started = time.perf_counter()
     observation = env.reset(task=trial.task, seed=trial.seed)
     calibration = env.calibration()
@@ -475,6 +480,10 @@ class PolicyEvaluation:
                  log: Callable[[str], None] = lambda text: print(text, file=sys.stderr)
                  ) -> None:
         """Prepare the folder; loading the world model waits for the first trial."""
+        # The simulator (MuJoCo, the 'sim' extra) is imported where it is started, so that
+        # importing this module needs no MuJoCo.
+        from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
+
         self._config = config
         self._out = Path(out)
         self._judge = judge

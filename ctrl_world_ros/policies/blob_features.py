@@ -44,7 +44,7 @@ import numpy as np
 
 from ctrl_world_ros.policies.base import CameraCalibration
 from ctrl_world_ros.policies.perception import backproject_to_plane, SegmentationConfig
-from ctrl_world_ros.sim.scene import BLOCK_COLORS, COLORS, NOVEL_BLOCK_COLORS
+from ctrl_world_ros.sim.vocabulary import BLOCK_COLORS, COLORS, NOVEL_BLOCK_COLORS
 
 FEATURE_COLORS = BLOCK_COLORS + NOVEL_BLOCK_COLORS + ('white', 'purple', 'orange')
 """Default colours: every block colour, the bowl (white), towel (purple) and region (orange)."""

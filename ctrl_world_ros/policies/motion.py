@@ -18,14 +18,13 @@ import math
 from typing import Dict, Optional, Tuple
 
 import numpy as np
-import pytorch_kinematics as pk
 from scipy.spatial.transform import Rotation
 import torch
 
 from ctrl_world_ros.robot.actions import normalize_joint_velocity
 from ctrl_world_ros.robot.description import (
     ARM_DOF, DROID_CONTROL_HZ, DROID_RESET_POSE, RobotDescription, TCP_OFFSET)
-from ctrl_world_ros.sim.controller import load_tracking_calibration, TrackingParams
+from ctrl_world_ros.sim.tracking import load_tracking_calibration, TrackingParams
 
 DOWN = np.diag([1.0, -1.0, -1.0])
 """TCP orientation [3, 3] pointing the fingers straight down at hand yaw 0."""
@@ -53,6 +52,10 @@ class ArmKinematics:
     def __init__(self, description: RobotDescription = RobotDescription(),
                  tcp_offset: float = TCP_OFFSET) -> None:
         """Build the pytorch-kinematics chain base -> flange once."""
+        # pytorch_kinematics loads MuJoCo (for its MJCF reader) when it is installed:
+        # imported here so that the policies import without the simulator's extra.
+        import pytorch_kinematics as pk
+
         if not isinstance(description, RobotDescription):
             raise ValueError(f'description must be a RobotDescription, got {description!r}')
         if not 0.0 <= float(tcp_offset) <= 0.5:

@@ -38,8 +38,8 @@ from ctrl_world_ros.policies.base import CameraCalibration, PolicyObservation
 from ctrl_world_ros.policies.motion import ArmKinematics
 from ctrl_world_ros.robot.arm_geometry import arm_capsules, Capsule, robot_mask  # noqa: F401
 from ctrl_world_ros.robot.camera import project_points  # noqa: F401 (re-exported)
-from ctrl_world_ros.sim.scene import COLORS, NOVEL_BLOCK_COLORS
 from ctrl_world_ros.sim.tasks import SIDES, SIZES, TASKS
+from ctrl_world_ros.sim.vocabulary import COLORS, NOVEL_BLOCK_COLORS
 
 EXTERIOR_VIEWS = ('exterior_1', 'exterior_2')
 """The exterior views a policy localises objects in."""
@@ -49,7 +49,7 @@ WRIST_VIEW = 'wrist'
 
 OBJECT_COLORS: Mapping[str, str] = MappingProxyType({
     'bowl': 'white', 'towel': 'purple', 'region': 'orange'})
-"""Colour (a key of :data:`ctrl_world_ros.sim.scene.COLORS`) of each non-block object."""
+"""Colour (a key of :data:`ctrl_world_ros.sim.vocabulary.COLORS`) of each non-block object."""
 
 GOAL_KINDS: Mapping[str, str] = MappingProxyType({
     'pick_place': 'bowl', 'place_on_towel': 'towel', 'push_to_region': 'region',

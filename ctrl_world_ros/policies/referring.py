@@ -27,8 +27,8 @@ import numpy as np
 from ctrl_world_ros.policies.base import PolicyObservation
 from ctrl_world_ros.policies.perception import (
     ObjectEstimate, ParsedInstruction, Perception, project_points)
-from ctrl_world_ros.sim.scene import BLOCK_COLORS, NOVEL_BLOCK_COLORS
 from ctrl_world_ros.sim.tasks import SIDES, SIZES
+from ctrl_world_ros.sim.vocabulary import BLOCK_COLORS, NOVEL_BLOCK_COLORS
 
 BLOCK_NAMES = BLOCK_COLORS + NOVEL_BLOCK_COLORS
 """Colours a block of the scene may have (the candidates of 'left' / 'right')."""

@@ -43,7 +43,7 @@ from ctrl_world_ros.policies.perception import (
     Perception, PerceptionConfig, WRIST_VIEW)
 from ctrl_world_ros.policies.referring import BLOCK_NAMES, find_blocks, resolve_target
 from ctrl_world_ros.robot.description import ARM_DOF, DROID_RESET_POSE
-from ctrl_world_ros.sim.scene import BLOCK_COLORS
+from ctrl_world_ros.sim.vocabulary import BLOCK_COLORS
 
 SUPPORTED_TASKS = ('pick_place', 'place_on_towel', 'push_to_region', 'stack',
                    'pick_place_size', 'pick_place_spatial', 'pick_place_unseen')

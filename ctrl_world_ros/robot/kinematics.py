@@ -11,7 +11,6 @@ import math
 from typing import Union
 
 import numpy as np
-import pytorch_kinematics as pk
 import torch
 
 from ctrl_world_ros.robot.description import ARM_DOF, RobotDescription
@@ -110,6 +109,11 @@ class ForwardKinematics:
                  device: Union[str, torch.device] = 'cpu',
                  dtype: torch.dtype = torch.float64) -> None:
         """Build the kinematic chain once, on ``device`` in ``dtype``."""
+        # pytorch_kinematics loads MuJoCo (for its MJCF reader) when it is installed:
+        # imported here so that importing this module (the policies, their evaluation)
+        # does not load the simulator's optional dependency.
+        import pytorch_kinematics as pk
+
         if not isinstance(description, RobotDescription):
             raise ValueError(f'description must be a RobotDescription, got {description!r}')
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:

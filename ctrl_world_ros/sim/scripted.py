@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from ctrl_world_ros.robot.actions import normalize_joint_velocity
 from ctrl_world_ros.robot.description import ARM_DOF, DROID_RESET_POSE
-from ctrl_world_ros.sim.scene import TABLE_TOP_Z
+from ctrl_world_ros.sim.vocabulary import TABLE_TOP_Z
 
 _DOWN = np.diag([1.0, -1.0, -1.0])
 _MIN_GRASP_Z = TABLE_TOP_Z + 0.03

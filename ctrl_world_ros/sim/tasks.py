@@ -21,7 +21,7 @@ seen; same success check):
 - ``pick_place_size``: "put the larger red block in the bowl" (bowl + both sizes of one
   colour, at least :data:`SAME_COLOR_GAP` apart, + a block of another colour).
 - ``pick_place_unseen``: "put the cyan block in the bowl" (bowl + a block of a colour of
-  :data:`~ctrl_world_ros.sim.scene.NOVEL_BLOCK_COLORS`, which the base tasks never draw,
+  :data:`~ctrl_world_ros.sim.vocabulary.NOVEL_BLOCK_COLORS`, which the base tasks never draw,
   + 2 blocks of base colours).
 
 Instruction following: the instructed object moved (> 3 cm) and no distractor did.
@@ -36,7 +36,7 @@ from typing import Dict, FrozenSet, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ctrl_world_ros.sim.scene import BlockSpec, NOVEL_BLOCK_COLORS, SceneSpec, TABLE_TOP_Z
+from ctrl_world_ros.sim.vocabulary import BlockSpec, NOVEL_BLOCK_COLORS, SceneSpec, TABLE_TOP_Z
 
 WORKSPACE = ((0.40, 0.68), (-0.24, 0.24))
 """Where objects are placed: (x range, y range) in the base frame, m."""

@@ -8,7 +8,7 @@ from ctrl_world_ros.policies.blob_features import (
     PLANE_SCALE)
 from ctrl_world_ros.policies.perception import color_mask, to_hsv
 from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
-from ctrl_world_ros.sim.scene import BLOCK_COLORS, COLORS, NOVEL_BLOCK_COLORS
+from ctrl_world_ros.sim.vocabulary import BLOCK_COLORS, COLORS, NOVEL_BLOCK_COLORS
 
 VIEWS = ('exterior_1', 'exterior_2', 'wrist')
 TABLE = (196, 160, 120)

@@ -19,8 +19,8 @@ from ctrl_world_ros.policies.perception import (
     project_points, robot_mask, SegmentationConfig, to_hsv, triangulate)
 from ctrl_world_ros.sim.cameras import CameraIntrinsics, project
 from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
-from ctrl_world_ros.sim.scene import BLOCK_COLORS, COLORS, NOVEL_BLOCK_COLORS
 from ctrl_world_ros.sim.tasks import SIDES, SIZES as SIZE_WORDS, TASKS
+from ctrl_world_ros.sim.vocabulary import BLOCK_COLORS, COLORS, NOVEL_BLOCK_COLORS
 
 SIZES = ((192, 320), (64, 96))
 

@@ -13,7 +13,7 @@ from ctrl_world_ros.sim.calibration import (
     chunk_mae, ChunkSet, estimate_gripper_speed, evaluate, fit_tracking_params,
     hold_prediction, main, make_chunks, model_prediction, naive_prediction,
     simulator_prediction)
-from ctrl_world_ros.sim.controller import (
+from ctrl_world_ros.sim.tracking import (
     CALIBRATION_FORMAT, load_tracking_calibration, simulate_reference, TrackingParams)
 
 PANDA = RobotDescription('panda')

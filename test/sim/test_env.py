@@ -12,7 +12,7 @@ from ctrl_world_ros.sim.cameras import (
     backproject, CameraIntrinsics, CameraPose, CameraRandomization, project,
     sample_exterior_poses, VIEWS)
 from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
-from ctrl_world_ros.sim.scene import COLORS
+from ctrl_world_ros.sim.vocabulary import COLORS
 
 SMALL = {'image_height': 48, 'image_width': 80}
 

@@ -9,9 +9,9 @@ from scipy.spatial.transform import Rotation
 
 from ctrl_world_ros.robot.description import GRIPPER_FINGER_TRAVEL, RobotDescription
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
-from ctrl_world_ros.sim.scene import (
-    BLOCK_COLORS, BLOCK_SIZES, BlockSpec, build_scene_xml, compile_scene, NOVEL_BLOCK_COLORS,
-    parse_urdf, rpy_to_quat, SceneSpec)
+from ctrl_world_ros.sim.scene import build_scene_xml, compile_scene, parse_urdf, rpy_to_quat
+from ctrl_world_ros.sim.vocabulary import (
+    BLOCK_COLORS, BLOCK_SIZES, BlockSpec, NOVEL_BLOCK_COLORS, SceneSpec)
 
 
 @pytest.mark.parametrize('model_name, prefix', [('fr3', None), ('panda', None),

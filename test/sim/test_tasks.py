@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
-from ctrl_world_ros.sim.scene import BLOCK_COLORS, NOVEL_BLOCK_COLORS, SceneSpec
 from ctrl_world_ros.sim.scripted import run_expert
 from ctrl_world_ros.sim.tasks import (
     BASE_TASK_NAMES, check_task_name, DOWNSTREAM_TASK_NAMES, make_task, SAME_COLOR_GAP,
     SimState, SPATIAL_GAP, TASK_NAMES, WORKSPACE)
+from ctrl_world_ros.sim.vocabulary import BLOCK_COLORS, NOVEL_BLOCK_COLORS, SceneSpec
 
 SCENE = SceneSpec()
 
