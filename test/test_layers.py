@@ -41,7 +41,9 @@ PENDING_UPWARD = frozenset({
 """Known violations still to be moved (issue 16): (file, imported module).
 
 Strict: a new violation fails, and so does one of these once it is gone (remove it here).
-The launcher reads the node parameter tables, which still live in ``ros/``.
+The launcher reads the node parameter tables, which still live in ``ros/``: moving them
+changes the generated ``config/*.yaml`` (their header names the dataclass's module) and
+``bench/node_overhead.py`` imports ``ros.node_config``.
 """
 
 PENDING_MUJOCO: frozenset = frozenset()
