@@ -2,8 +2,8 @@
 
 Every module of ``ctrl_world_ros/`` is parsed with ``ast``; every import counts (module
 level, inside functions, under ``TYPE_CHECKING``). A subpackage may import itself and the
-subpackages below it in :data:`LAYERS`, never one above it; only the ROS shells (``ros/``
-and ``cli/``) import rclpy, ROS message packages or ``ctrl_world_ros.ros``; and the
+subpackages below it in :data:`LAYERS`, never one above it; only the ROS shells (``ros/``,
+``launching/`` and ``cli/``) import rclpy, ROS message packages or ``ctrl_world_ros.ros``; and the
 policies and their evaluation import without MuJoCo (an optional extra).
 """
 
@@ -20,12 +20,15 @@ PACKAGE_DIR = Path(__file__).resolve().parents[1] / PACKAGE
 
 LAYERS = (
     'robot', 'bag', 'data', 'model', 'rollout', 'sim', 'policies', 'evaluation', 'training',
-    'improvement', 'launching', 'ros', 'cli',
+    'improvement', 'ros', 'launching', 'cli',
 )
 """The subpackages of ctrl_world_ros, bottom to top."""
 
-ROS_SHELLS = ('ros', 'cli')
-"""The only subpackages that may import rclpy, ``*_msgs`` packages or ctrl_world_ros.ros."""
+ROS_SHELLS = ('ros', 'launching', 'cli')
+"""The only subpackages that may import rclpy, ``*_msgs`` packages or ctrl_world_ros.ros.
+
+``launching`` starts the ROS nodes (and reads their parameter tables), like ``cli``.
+"""
 
 ROS_PACKAGES = ('rclpy', 'builtin_interfaces', 'rosidl_runtime_py', 'launch', 'launch_ros')
 """ROS Python packages besides the ``*_msgs`` message packages."""
@@ -33,18 +36,6 @@ ROS_PACKAGES = ('rclpy', 'builtin_interfaces', 'rosidl_runtime_py', 'launch', 'l
 MUJOCO_FREE_LAYERS = ('policies', 'evaluation')
 """Subpackages whose every module must import without MuJoCo."""
 
-PENDING_UPWARD = frozenset({
-    ('ctrl_world_ros/launching/virtual_robot.py', 'ctrl_world_ros.ros.node_config'),
-    ('ctrl_world_ros/launching/virtual_robot.py', 'ctrl_world_ros.ros.sim_robot_config'),
-    ('ctrl_world_ros/launching/virtual_robot.py', 'ctrl_world_ros.ros.policy_client_config'),
-})
-"""Known violations still to be moved (issue 16): (file, imported module).
-
-Strict: a new violation fails, and so does one of these once it is gone (remove it here).
-The launcher reads the node parameter tables, which still live in ``ros/``: moving them
-changes the generated ``config/*.yaml`` (their header names the dataclass's module) and
-``bench/node_overhead.py`` imports ``ros.node_config``.
-"""
 
 PENDING_MUJOCO: frozenset = frozenset()
 """Modules that still load MuJoCo. Strict, as above."""
@@ -102,14 +93,9 @@ def test_imports_point_only_down():
                 continue
             if own and LAYERS.index(parts[1]) > LAYERS.index(own):
                 upward.append((path, line, module, own))
-    found = {(str(path.relative_to(PACKAGE_DIR.parent)), module)
-             for path, _, module, _ in upward}
-    new = [f'{where(path, line, module)} ({own} -> {module.split(".")[1]}: upward)'
-           for path, line, module, own in upward
-           if (str(path.relative_to(PACKAGE_DIR.parent)), module) not in PENDING_UPWARD]
-    assert not new, 'imports from a lower layer to a higher one:\n' + '\n'.join(new)
-    gone = sorted(PENDING_UPWARD - found)
-    assert not gone, f'fixed, remove from PENDING_UPWARD: {gone}'
+    found = [f'{where(path, line, module)} ({own} -> {module.split(".")[1]}: upward)'
+             for path, line, module, own in upward]
+    assert not found, 'imports from a lower layer to a higher one:\n' + '\n'.join(found)
 
 
 def test_only_the_ros_shells_import_ros():
@@ -121,8 +107,7 @@ def test_only_the_ros_shells_import_ros():
             top = module.split('.')[0]
             if top in ROS_PACKAGES or top.endswith('_msgs') \
                     or module == f'{PACKAGE}.ros' or module.startswith(f'{PACKAGE}.ros.'):
-                if (str(path.relative_to(PACKAGE_DIR.parent)), module) not in PENDING_UPWARD:
-                    found.append(where(path, line, module))
+                found.append(where(path, line, module))
     assert not found, (f'ROS imports outside {ROS_SHELLS}:\n' + '\n'.join(found))
 
 

@@ -22,9 +22,10 @@ from typing import Any, Dict, List, Sequence
 
 import yaml
 
-from ctrl_world_ros.launching.supervisor import exit_now, STOP_TIMEOUT_S, Supervisor
+from ctrl_world_ros.launching.supervisor import STOP_TIMEOUT_S, Supervisor
 from ctrl_world_ros.launching.virtual_robot import (
     process_specs, ROBOTS, VirtualRobotLaunch)
+from ctrl_world_ros.ros.process_exit import exit_now
 
 _INTEGER_ARGUMENTS = ('max_steps',)
 
@@ -116,7 +117,7 @@ def launch_settings(args: argparse.Namespace) -> VirtualRobotLaunch:
 def run_launch(args: argparse.Namespace) -> int:
     """Handle ``launch``: run the processes until they end, then end this process.
 
-    The process ends with the exit status (:func:`ctrl_world_ros.launching.supervisor
+    The process ends with the exit status (:func:`ctrl_world_ros.ros.process_exit
     .exit_now`: the ``ctrl-world`` command has torch loaded, whose teardown took seconds);
     ``--print`` returns 0.
     """

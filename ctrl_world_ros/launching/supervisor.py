@@ -14,7 +14,6 @@ What ``ros2 launch`` does for its processes, for users with only the PyPI wheels
   a shutdown by a forwarded SIGINT / SIGTERM whose processes all exit 0 is a clean one.
 """
 
-import atexit
 from dataclasses import dataclass, field
 import os
 import shlex
@@ -23,7 +22,7 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Dict, List, Mapping, NoReturn, Optional, Sequence, TextIO
+from typing import Dict, List, Mapping, Optional, Sequence, TextIO
 
 STOP_TIMEOUT_S = 5.0
 """Wait after SIGINT before SIGTERM, and after SIGTERM before SIGKILL (as ros2 launch)."""
@@ -54,25 +53,6 @@ class ProcessSpec:
             raise ValueError(f'a process name must be a word, got {self.name!r}')
         if not self.command:
             raise ValueError(f'process {self.name!r} has an empty command')
-
-
-def exit_now(code: int) -> NoReturn:
-    """End the process with status ``code`` now, without the interpreter's module teardown.
-
-    Call it once everything is closed. The ``atexit`` handlers run and the standard streams
-    are flushed; the module teardown is skipped: with torch and MuJoCo loaded it took
-    several seconds on the busy 2-core development machine, past the 2-s bound of a
-    shutdown (``test/ros/test_shutdown.py`` measures the bound).
-    """
-    try:
-        atexit._run_exitfuncs()
-    finally:
-        for stream in (sys.stdout, sys.stderr):
-            try:
-                stream.flush()
-            except (OSError, ValueError):
-                pass
-        os._exit(code)
 
 
 def exit_status(returncode: int) -> int:

@@ -59,7 +59,6 @@ import yaml
 from ctrl_world_ros.bag.episode_metadata import EpisodeMetadata
 from ctrl_world_ros.bag.qos import QosProfile
 from ctrl_world_ros.bag.recovery import recover_folder
-from ctrl_world_ros.launching.supervisor import exit_now
 from ctrl_world_ros.robot.actions import CONTROL_HZ
 from ctrl_world_ros.robot.description import gripper_to_finger, RobotDescription
 from ctrl_world_ros.rollout.cancellation import PredictionCancelled
@@ -69,6 +68,7 @@ from ctrl_world_ros.ros import conversions
 from ctrl_world_ros.ros.episode_recorder import EpisodeRecorder, RecordedTopic
 from ctrl_world_ros.ros.node_config import (
     ParameterTable, resolve_record_folder, RobotNodeConfig, SetupError, VIEWS)
+from ctrl_world_ros.ros.process_exit import exit_now
 
 POLL_PERIOD_S = 0.02
 """Wall-clock period of the timer that hands closed chunks to the worker."""
@@ -896,7 +896,7 @@ def exit_process(code: int) -> NoReturn:
     """End the process with status ``code`` now, without the interpreter's teardown.
 
     Call it once everything is closed (the node destroyed, rclpy shut down, which also
-    flushes the ROS log files); see :func:`ctrl_world_ros.launching.supervisor.exit_now`.
+    flushes the ROS log files); see :func:`ctrl_world_ros.ros.process_exit.exit_now`.
     Skipping the module teardown also skips the wait for a worker abandoned in a long step
     (:data:`SHUTDOWN_WAIT_S`).
     """
