@@ -27,6 +27,7 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
@@ -105,21 +106,32 @@ def node_command(args: argparse.Namespace, record_folder: Path) -> List[str]:
 
 
 class DemoClient:
-    """The scripted client: counts joint states, sends actions chunk by chunk."""
+    """The scripted client: follows the sim time of /clock and /joint_states, sends chunks.
+
+    A chunk is done when a joint state stamped at its last step has arrived: counting
+    messages instead would end a chunk early whenever the initial observation arrives late.
+    """
 
     def __init__(self, context: Context):
         """Create the client node on ``context``."""
         self.node = Node('world_model_demo_client', context=context)
         qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.publisher = self.node.create_publisher(Float64MultiArray, '/droid/action', qos)
-        self.states = 0
+        self.clock_ns: Optional[int] = None
+        self.state_ns: Optional[int] = None
         self.node.create_subscription(JointState, '/joint_states', self._on_state, qos)
+        self.node.create_subscription(Clock, '/clock', self._on_clock, qos)
         self.reset_client = self.node.create_client(Trigger, RESET_SERVICE)
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(self.node)
 
     def _on_state(self, message: JointState) -> None:
-        self.states += 1
+        stamp = _nanoseconds(message.header.stamp)
+        self.state_ns = stamp if self.state_ns is None else max(self.state_ns, stamp)
+
+    def _on_clock(self, message: Clock) -> None:
+        stamp = _nanoseconds(message.clock)
+        self.clock_ns = stamp if self.clock_ns is None else max(self.clock_ns, stamp)
 
     def spin_until(self, done, timeout: float, what: str, node: subprocess.Popen) -> None:
         """Spin until ``done()``; fail if ``timeout`` passes or the node process ends."""
@@ -138,19 +150,29 @@ class DemoClient:
         self.node.destroy_node()
 
 
+def _nanoseconds(stamp) -> int:
+    """Return a builtin_interfaces Time as integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
 def _drive(client: DemoClient, node: subprocess.Popen, args: argparse.Namespace) -> None:
     client.spin_until(lambda: client.reset_client.service_is_ready(), args.timeout,
                       'world-model node (its ~/reset service)', node)
     client.spin_until(lambda: client.publisher.get_subscription_count() > 0, args.timeout,
                       'subscription of /droid/action', node)
+    client.spin_until(lambda: client.clock_ns is not None, args.timeout,
+                      "the node's /clock", node)
+    start_ns = client.clock_ns
+    step_ns = 1e9 / CONTROL_HZ
     actions = scripted_actions(args.chunks)
     for index in range(args.chunks):
-        target = client.states + CHUNK_STEPS
+        # The chunk's last step, less half a step for the stamps' rounding to whole ns.
+        target = start_ns + ((index + 1) * CHUNK_STEPS - 0.5) * step_ns
         started = time.monotonic()
         for action in actions[index * CHUNK_STEPS:(index + 1) * CHUNK_STEPS]:
             client.publisher.publish(Float64MultiArray(data=[float(v) for v in action]))
-        client.spin_until(lambda: client.states >= target, args.timeout,
-                          f'imagined observations of chunk {index + 1}', node)
+        client.spin_until(lambda: client.state_ns is not None and client.state_ns >= target,
+                          args.timeout, f'imagined observations of chunk {index + 1}', node)
         elapsed = time.monotonic() - started
         print(f'chunk {index + 1}/{args.chunks}: {CHUNK_STEPS / CONTROL_HZ:.0f} s imagined in '
               f'{elapsed:.2f} s of wall-clock time', file=sys.stderr)
