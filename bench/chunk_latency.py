@@ -98,7 +98,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.config in composite_config_names():
-        print(json.dumps(composite_chunks(args.config, args.steps or 2, args.repeats)))
+        print(json.dumps(composite_chunks(args.config, args.steps or 1, args.repeats)))
         return
     device = torch.device(args.device)
     config = get_config(args.config)

@@ -28,6 +28,7 @@ from ctrl_world_ros.evaluation.quality import (
 from ctrl_world_ros.evaluation.report import frame_strip, horizon_plot, markdown_table
 from ctrl_world_ros.model.composite.model import CompositeWorldModel
 from ctrl_world_ros.model.sampler import get_sampler_preset, SAMPLER_PRESETS
+from ctrl_world_ros.rollout.engine import ImaginationConfig
 from ctrl_world_ros.rollout.history import HISTORY_MODES, HistoryConfig
 from ctrl_world_ros.ros.world_model_setup import default_history_indices, load_world_model
 
@@ -61,8 +62,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     quality.add_argument('--max-clips', type=int, default=None, help='use at most N clips')
     quality.add_argument('--sampler', default='fast', choices=sorted(SAMPLER_PRESETS),
                          help='sampler preset of latent models')
-    quality.add_argument('--composite-steps', type=int, default=2,
-                         help='Euler steps per chunk of compositing models (default 2)')
+    quality.add_argument('--composite-steps', type=int, default=ImaginationConfig.composite_steps,
+                         help='Euler steps per chunk of compositing models (default: the '
+                         "engine's, %(default)s)")
     quality.add_argument('--uncalibrated', action='store_true',
                          help='also score each compositing model without the calibration '
                               '(no arm masks: the ablation of the masks)')

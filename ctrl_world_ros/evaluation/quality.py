@@ -159,7 +159,7 @@ def imagine(model: CtrlWorldModel, clips: Sequence[Clip], chunks: int, history: 
 
 
 def imagine_composite(model: CompositeWorldModel, clips: Sequence[Clip], chunks: int,
-                      steps: int = 2, seed: int = 0, calibrated: bool = True,
+                      steps: int = 1, seed: int = 0, calibrated: bool = True,
                       progress: bool = True) -> np.ndarray:
     """Roll a compositing model out along each clip's recorded joints [N, T, V, H, W, 3].
 

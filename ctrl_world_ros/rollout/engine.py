@@ -54,7 +54,7 @@ class ImaginationConfig:
     steps_per_frame: int = 3
     frame_fill: str = 'hold'
     memory_capacity: int = 512
-    composite_steps: int = 2
+    composite_steps: int = 1
 
     def __post_init__(self):
         if self.memory_capacity < 2:

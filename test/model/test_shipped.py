@@ -6,6 +6,7 @@ import pytest
 
 from ctrl_world_ros.model.checkpoint import load_checkpoint
 from ctrl_world_ros.model.composite.checkpoint import load_composite
+from ctrl_world_ros.model.composite.config import get_composite_config
 from ctrl_world_ros.model.composite.model import CompositeWorldModel
 from ctrl_world_ros.model.shipped import MODEL_CARD, shipped_checkpoint, SIM_START
 from ctrl_world_ros.model.world_model import CtrlWorldModel
@@ -29,6 +30,8 @@ def test_the_default_model_ships_small_with_a_model_card():
         'the shipped model was not trained with the default recipe')
     model = load_composite(folder)
     assert isinstance(model, CompositeWorldModel) and model.config.name == 'default'
+    assert model.config == get_composite_config('default'), (
+        'the shipped config.json is not the registered default config')
     assert shipped_checkpoint('tiny') is None
     assert SIM_START.is_file()
 

@@ -92,7 +92,7 @@ class CompositeConfig:
     use_arm_warp: bool = True
     inpaint_memory: bool = True
     grasp_memory: bool = True
-    hard_mixture: bool = True
+    hard_mixture: bool = False
     pose_low: Tuple[float, ...] = (0.2, -0.6, -0.05, -math.pi, -math.pi, -math.pi, 0.0)
     pose_high: Tuple[float, ...] = (0.9, 0.6, 0.8, math.pi, math.pi, math.pi, 1.0)
 
