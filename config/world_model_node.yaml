@@ -17,7 +17,7 @@ world_model_node:
     # 'accurate' (25 Heun steps) or 'fidelity' (4 Euler steps, latent_default's best open-
     # loop PSNR)
     sampler_preset: fast
-    # sampler steps (0 = the preset's; the compositing default: 2)
+    # sampler steps (0 = the preset's; the compositing default: 1)
     steps: 0
     # classifier-free guidance weight of the last future frame, >= 1 (0 = the preset's; 1
     # = no guidance)

@@ -346,7 +346,7 @@ class WorldModelNodeConfig(RobotNodeConfig):
         "own few-step sampler): 'fast' (8 Euler steps), 'official' (50 Euler steps, as "
         "Ctrl-World), 'accurate' (25 Heun steps) or 'fidelity' (4 Euler steps, "
         "latent_default's best open-loop PSNR)")
-    steps: int = param(0, "sampler steps (0 = the preset's; the compositing default: 2)")
+    steps: int = param(0, "sampler steps (0 = the preset's; the compositing default: 1)")
     guidance: float = param(
         0.0, 'classifier-free guidance weight of the last future frame, >= 1 (0 = the '
         "preset's; 1 = no guidance)")
