@@ -11,7 +11,7 @@ have the same topics, so the client differs only by the remapping of its reset s
 A non-empty ``policy`` starts ``policy_client_node`` on the chosen robot. If the robot
 node exits, or the client fails, everything is shut down. Users with only the PyPI
 wheels run the same processes with ``ctrl-world launch`` (same argument names;
-``ctrl_world_ros/launching/virtual_robot.py``). Arguments and behaviour:
+``ctrl_world_ros/ros/virtual_robot.py``). Arguments and behaviour:
 ``msg_docs/launch.md``. ``test/launch/test_launch_file.py`` checks statically that every
 executable, parameters file and parameter named here exists.
 """

@@ -2,8 +2,8 @@
 
 Every module of ``ctrl_world_ros/`` is parsed with ``ast``; every import counts (module
 level, inside functions, under ``TYPE_CHECKING``). A subpackage may import itself and the
-subpackages below it in :data:`LAYERS`, never one above it; only the ROS shells (``ros/``,
-``launching/`` and ``cli/``) import rclpy, ROS message packages or ``ctrl_world_ros.ros``; and the
+subpackages below it in :data:`LAYERS`, never one above it; only the ROS shells (``ros/``
+and ``cli/``) import rclpy, ROS message packages or ``ctrl_world_ros.ros``; and the
 policies and their evaluation import without MuJoCo (an optional extra).
 """
 
@@ -20,15 +20,12 @@ PACKAGE_DIR = Path(__file__).resolve().parents[1] / PACKAGE
 
 LAYERS = (
     'robot', 'bag', 'data', 'model', 'rollout', 'sim', 'policies', 'evaluation', 'training',
-    'improvement', 'ros', 'launching', 'cli',
+    'improvement', 'launching', 'ros', 'cli',
 )
 """The subpackages of ctrl_world_ros, bottom to top."""
 
-ROS_SHELLS = ('ros', 'launching', 'cli')
-"""The only subpackages that may import rclpy, ``*_msgs`` packages or ctrl_world_ros.ros.
-
-``launching`` starts the ROS nodes (and reads their parameter tables), like ``cli``.
-"""
+ROS_SHELLS = ('ros', 'cli')
+"""The only subpackages that may import rclpy, ``*_msgs`` packages or ctrl_world_ros.ros."""
 
 ROS_PACKAGES = ('rclpy', 'builtin_interfaces', 'rosidl_runtime_py', 'launch', 'launch_ros')
 """ROS Python packages besides the ``*_msgs`` message packages."""

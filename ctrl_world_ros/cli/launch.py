@@ -23,9 +23,9 @@ from typing import Any, Dict, List, Sequence
 import yaml
 
 from ctrl_world_ros.launching.supervisor import STOP_TIMEOUT_S, Supervisor
-from ctrl_world_ros.launching.virtual_robot import (
-    process_specs, ROBOTS, VirtualRobotLaunch)
 from ctrl_world_ros.ros.process_exit import exit_now
+from ctrl_world_ros.ros.virtual_robot import (
+    process_specs, ROBOTS, VirtualRobotLaunch)
 
 _INTEGER_ARGUMENTS = ('max_steps',)
 

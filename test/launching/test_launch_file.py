@@ -17,12 +17,12 @@ import pytest
 import yaml
 
 from ctrl_world_ros.cli.main import main
-from ctrl_world_ros.launching.virtual_robot import (
-    CLIENT_NODE, CLIENT_RESET_SERVICE, EXTRA_CLIENT_PARAMETERS, process_specs, reset_service,
-    ROBOT_NODES, VirtualRobotLaunch)
 from ctrl_world_ros.ros.node_config import DEFAULT_RECORD_FOLDER, WorldModelNodeConfig
 from ctrl_world_ros.ros.policy_client_config import PolicyClientConfig
 from ctrl_world_ros.ros.sim_robot_config import SimRobotNodeConfig
+from ctrl_world_ros.ros.virtual_robot import (
+    CLIENT_NODE, CLIENT_RESET_SERVICE, EXTRA_CLIENT_PARAMETERS, process_specs, reset_service,
+    ROBOT_NODES, VirtualRobotLaunch)
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 LAUNCH_FILE = REPO_ROOT / 'launch' / 'virtual_robot.launch.py'
