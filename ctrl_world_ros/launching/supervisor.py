@@ -200,10 +200,10 @@ class Supervisor:
                     failure = status
                 if stopping_since is None:
                     stopping_since = self._stop_all()
+            if all(running.reported for running in self._running.values()):
+                break  # not 'none alive': one that ended since its poll is reported first
             alive = self._alive_names()
-            if not alive:
-                break
-            if stopping_since is not None:
+            if stopping_since is not None and alive:
                 waited = time.monotonic() - stopping_since
                 if escalated == 0 and waited > self._stop_timeout:
                     self.say(f'{alive} still running {self._stop_timeout:g} s after the stop: '

@@ -84,7 +84,7 @@ def test_output_is_prefixed_and_a_clean_exit_leaves_the_others_running():
 
 @pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
 def test_a_terminal_s_signal_reaches_each_process_once_and_all_stop(signum):
-    run = Supervised('robot', 'client')
+    run = Supervised('robot', 'client', stop_timeout=10.0)  # no escalation under load
     for name in ('robot', 'client'):
         run.wait_for(rf'^\[{name}\] {name} ready$')
     pids = [int(run.wait_for(rf'^\[launch\] started {name} \(pid (\d+)\)').group(1))
