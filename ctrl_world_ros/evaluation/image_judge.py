@@ -37,9 +37,10 @@ from typing import Callable, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from ctrl_world_ros.policies.base import CameraCalibration, PolicyObservation
+from ctrl_world_ros.policies.instructions import (
+    BLOCK_GOAL, parse_instruction, ParsedInstruction)
 from ctrl_world_ros.policies.perception import (
-    BLOCK_GOAL, EXTERIOR_VIEWS, Footprint, object_height, ObjectEstimate, parse_instruction,
-    ParsedInstruction, Perception, PerceptionConfig)
+    EXTERIOR_VIEWS, Footprint, object_height, ObjectEstimate, Perception, PerceptionConfig)
 from ctrl_world_ros.policies.referring import (
     find_blocks, locate_target, match_blocks, resolve_target)
 from ctrl_world_ros.robot.description import DROID_RESET_POSE

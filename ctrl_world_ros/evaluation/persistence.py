@@ -16,7 +16,7 @@ from typing import Dict, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ctrl_world_ros.policies.perception import (
+from ctrl_world_ros.policies.segmentation import (
     color_mask, find_blobs, SegmentationConfig, to_hsv)
 from ctrl_world_ros.sim.vocabulary import BLOCK_COLORS, NOVEL_BLOCK_COLORS
 

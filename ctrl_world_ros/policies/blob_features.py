@@ -2,8 +2,8 @@
 
 Each view is resized (area interpolation) to a fixed ``FEATURE_SIZE`` and segmented
 into the scene colours with the thresholds of
-:class:`~ctrl_world_ros.policies.perception.SegmentationConfig` (every pixel gets at
-most one colour, as :func:`~ctrl_world_ros.policies.perception.color_mask` decides). For
+:class:`~ctrl_world_ros.policies.segmentation.SegmentationConfig` (every pixel gets at
+most one colour, as :func:`~ctrl_world_ros.policies.segmentation.color_mask` decides). For
 each view, each colour and each of the ``blobs`` largest connected blobs of that colour
 the feature vector holds 6 values:
 
@@ -43,7 +43,8 @@ import cv2
 import numpy as np
 
 from ctrl_world_ros.policies.base import CameraCalibration
-from ctrl_world_ros.policies.perception import backproject_to_plane, SegmentationConfig
+from ctrl_world_ros.policies.pinhole import backproject_to_plane
+from ctrl_world_ros.policies.segmentation import SegmentationConfig
 from ctrl_world_ros.sim.vocabulary import BLOCK_COLORS, COLORS, NOVEL_BLOCK_COLORS
 
 FEATURE_COLORS = BLOCK_COLORS + NOVEL_BLOCK_COLORS + ('white', 'purple', 'orange')
@@ -99,7 +100,7 @@ def label_colors(images: np.ndarray, colors: Sequence[str] = FEATURE_COLORS,
     """Return uint8 labels [..., H, W] of RGB uint8 images [..., H, W, 3].
 
     Label 0: none of ``colors``; label i + 1: ``colors[i]``, the pixels
-    :func:`~ctrl_world_ros.policies.perception.color_mask` gives that colour (computed in
+    :func:`~ctrl_world_ros.policies.segmentation.color_mask` gives that colour (computed in
     one pass for all colours).
     """
     colors = check_colors(colors)

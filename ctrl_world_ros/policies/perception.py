@@ -1,33 +1,24 @@
-"""Perception from images and camera calibration only: instructions, colours, positions.
+"""Perception from images and camera calibration only: objects fused over the views.
 
 What a scripted policy (and an image judge) needs to find the tabletop objects of the
 simulator's tasks without reading simulator state, so that it works unchanged on
-imagined (world-model) images:
-
-- :func:`parse_instruction`: the task, the target colour, the goal and a referring
-  relation ('left', 'larger', ...), table-driven from the task templates of
-  :mod:`ctrl_world_ros.sim.tasks` (:mod:`ctrl_world_ros.policies.referring` resolves the
-  relations);
-- :func:`color_mask`: HSV colour segmentation of the scene's object colours, tolerant
-  of blur and of small (64 x 96) images; :func:`find_blobs`: connected components;
-- :func:`pixel_rays`, :func:`backproject_to_plane`, :func:`triangulate`,
-  :func:`project_points`: pinhole geometry with a :class:`CameraCalibration` (pose =
-  optical frame, x right, y down, z forward, in the robot base frame);
-- :func:`robot_mask`: the pixels the arm covers, from its joints (forward kinematics of
-  the URDF collision shapes), so that white arm links are not taken for the bowl;
-- :class:`Perception`: fuses the two exterior views into one base-frame estimate with a
-  confidence (:class:`ObjectEstimate`; :meth:`Perception.locate_all`: one per object
-  when several share a colour), finds flat footprints (towel, square marker) and
-  reads the wrist view (its calibration from the joints and the hand-eye calibration).
+imagined (world-model) images. :class:`Perception` fuses the two exterior views into one
+base-frame estimate with a confidence (:class:`ObjectEstimate`;
+:meth:`Perception.locate_all`: one per object when several share a colour), finds flat
+footprints (towel, square marker) and reads the wrist view (its calibration from the
+joints and the hand-eye calibration). Its parts: instructions
+(:mod:`~ctrl_world_ros.policies.instructions`), colour segmentation
+(:mod:`~ctrl_world_ros.policies.segmentation`), pinhole geometry
+(:mod:`~ctrl_world_ros.policies.pinhole`) and the arm's mask
+(:func:`ctrl_world_ros.robot.arm_geometry.robot_mask`: the pixels the arm covers, so
+that white arm links are not taken for the bowl).
 
 Units: metres and radians in the robot base frame (table top z = 0); images are RGB
 uint8 [H, W, 3]; pixel (0, 0) is the centre of the top-left pixel.
 """
 
-import colorsys
 from dataclasses import dataclass
 import math
-import re
 from types import MappingProxyType
 from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
@@ -35,27 +26,19 @@ import cv2
 import numpy as np
 
 from ctrl_world_ros.policies.base import CameraCalibration, PolicyObservation
+from ctrl_world_ros.policies.instructions import object_color
 from ctrl_world_ros.policies.motion import ArmKinematics
-from ctrl_world_ros.robot.arm_geometry import arm_capsules, Capsule, robot_mask  # noqa: F401
-from ctrl_world_ros.robot.camera import project_points  # noqa: F401 (re-exported)
-from ctrl_world_ros.sim.tasks import SIDES, SIZES, TASKS
-from ctrl_world_ros.sim.vocabulary import COLORS, NOVEL_BLOCK_COLORS
+from ctrl_world_ros.policies.pinhole import (
+    backproject_to_plane, HandEyeCalibration, pixel_rays, triangulate)
+from ctrl_world_ros.policies.segmentation import (
+    Blob, CHROMATIC_COLORS, color_mask, find_blobs, SegmentationConfig, to_hsv)
+from ctrl_world_ros.robot.arm_geometry import arm_capsules, robot_mask
 
 EXTERIOR_VIEWS = ('exterior_1', 'exterior_2')
 """The exterior views a policy localises objects in."""
 
 WRIST_VIEW = 'wrist'
 """The wrist view."""
-
-OBJECT_COLORS: Mapping[str, str] = MappingProxyType({
-    'bowl': 'white', 'towel': 'purple', 'region': 'orange'})
-"""Colour (a key of :data:`ctrl_world_ros.sim.vocabulary.COLORS`) of each non-block object."""
-
-GOAL_KINDS: Mapping[str, str] = MappingProxyType({
-    'pick_place': 'bowl', 'place_on_towel': 'towel', 'push_to_region': 'region',
-    'stack': 'block', 'pick_place_spatial': 'bowl', 'pick_place_size': 'bowl',
-    'pick_place_unseen': 'bowl'})
-"""What the goal of each task is: an object name, or 'block' (another block)."""
 
 OBJECT_HEIGHTS: Mapping[str, float] = MappingProxyType({
     'block': 0.025, 'bowl': 0.02, 'towel': 0.003, 'region': 0.001})
@@ -65,274 +48,6 @@ OBJECT_HEIGHT_RANGES: Mapping[str, Tuple[float, float]] = MappingProxyType({
     'block': (-0.02, 0.3), 'bowl': (-0.01, 0.09), 'towel': (-0.02, 0.03),
     'region': (-0.02, 0.03)})
 """Heights (min, max) above the table, m, where a triangulated object may be."""
-
-BLOCK_GOAL = 'block'
-
-
-# -- instructions ---------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ParsedInstruction:
-    """What an instruction asks for.
-
-    Attributes:
-        task: the task whose template matched (a key of ``sim.tasks.TASKS``; an
-            instruction of ``pick_place``'s form whose colour is one of
-            ``NOVEL_BLOCK_COLORS`` is ``pick_place_unseen``).
-        target: colour of the block to move (a key of ``COLORS``); '' when the
-            instruction names no colour ('left' / 'right': any block).
-        goal: 'bowl', 'towel', 'region' or 'block' (put it on another block).
-        goal_color: colour of the goal (the other block's for 'block').
-        relation: the referring expression that picks the block among the candidates:
-            '' (the colour alone), 'left' / 'right' (the block with the largest /
-            smallest base-frame y), 'larger' / 'smaller' (of the blocks of the target
-            colour); see :mod:`ctrl_world_ros.policies.referring`.
-
-    """
-
-    task: str
-    target: str
-    goal: str
-    goal_color: str
-    relation: str = ''
-
-    @property
-    def goal_name(self) -> str:
-        """Name the goal is located by: the goal block's colour, or the goal object."""
-        return self.goal_color if self.goal == BLOCK_GOAL else self.goal
-
-
-_PLACEHOLDERS: Mapping[str, str] = MappingProxyType({
-    'target': '(?P<target>[a-z]+)', 'goal': '(?P<goal>[a-z]+)',
-    'side': '(?P<side>' + '|'.join(SIDES) + ')',
-    'size': '(?P<size>' + '|'.join(SIZES) + ')'})
-
-_NOVEL_TASKS: Mapping[str, str] = MappingProxyType({'pick_place': 'pick_place_unseen'})
-"""The task an instruction of a base task's form is when it names a novel colour."""
-
-
-def _template_pattern(template: str) -> 're.Pattern':
-    parts = re.split(r'(\{[a-z]+\})', template)
-    regex = ''.join(_PLACEHOLDERS[part[1:-1]] if part.startswith('{') else
-                    r'\s+'.join(re.escape(word) for word in part.split(' '))
-                    for part in parts)
-    return re.compile(regex.replace(r'\ ', r'\s+'))
-
-
-_PATTERNS: Tuple[Tuple[str, 're.Pattern'], ...] = tuple(
-    (name, _template_pattern(template)) for name, task in sorted(TASKS.items())
-    for template in task.templates)
-
-
-def parse_instruction(instruction: str) -> ParsedInstruction:
-    """Parse an instruction of the simulator's tasks (case and spacing insensitive).
-
-    Raises:
-        ValueError: no task template matches, or it names an unknown colour.
-
-    """
-    text = ' '.join(str(instruction).lower().replace('.', ' ').split())
-    for task, pattern in _PATTERNS:
-        match = pattern.fullmatch(text)
-        if match is None:
-            continue
-        groups = match.groupdict()
-        target = groups.get('target') or ''
-        goal = GOAL_KINDS[task]
-        goal_color = groups.get('goal') or OBJECT_COLORS.get(goal, '')
-        relation = groups.get('side') or groups.get('size') or ''
-        for color in ((target, goal_color) if 'target' in groups else (goal_color,)):
-            if color not in COLORS:
-                raise ValueError(f'instruction {instruction!r} names an unknown colour '
-                                 f'{color!r} (known: {", ".join(sorted(COLORS))})')
-        if target in NOVEL_BLOCK_COLORS and task in _NOVEL_TASKS:
-            task = _NOVEL_TASKS[task]
-        return ParsedInstruction(task, target, goal, goal_color, relation)
-    examples = '; '.join(TASKS[name].templates[0] for name in sorted(TASKS))
-    raise ValueError(f'cannot parse instruction {instruction!r}: it matches no task template '
-                     f'(e.g. {examples})')
-
-
-# -- colours --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class SegmentationConfig:
-    """Colour thresholds (HSV, each in [0, 1]; hue distances in degrees).
-
-    A pixel is of a chromatic colour when its saturation and value are high enough and
-    its hue is nearer to that colour's hue than to any other scene colour's, within
-    ``max_hue_distance``; white (the bowl) is low saturation and high value.
-
-    Attributes:
-        min_saturation: saturation of chromatic pixels (the table has about 0.39).
-        orange_min_saturation: saturation of orange pixels (the table's hue is orange's).
-        min_value: value of chromatic pixels.
-        max_hue_distance: largest hue distance to a colour, degrees.
-        white_max_saturation: saturation of white pixels.
-        white_min_value: value of white pixels.
-        min_blob_fraction: smallest blob, as a fraction of the image area.
-        min_blob_pixels: smallest blob in any image, pixels (2: a lone pixel where two
-            colours blend, e.g. red next to green looks yellow, is no object).
-
-    """
-
-    min_saturation: float = 0.45
-    orange_min_saturation: float = 0.6
-    min_value: float = 0.2
-    max_hue_distance: float = 22.0
-    white_max_saturation: float = 0.16
-    white_min_value: float = 0.62
-    min_blob_fraction: float = 1.5e-4
-    min_blob_pixels: int = 2
-
-    def __post_init__(self) -> None:
-        """Validate the thresholds."""
-        for name in ('min_saturation', 'orange_min_saturation', 'min_value',
-                     'white_max_saturation', 'white_min_value'):
-            value = getattr(self, name)
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f'{name} must be in [0, 1], got {value!r}')
-        if not 1.0 <= self.max_hue_distance <= 90.0:
-            raise ValueError(f'max_hue_distance must be in [1, 90] degrees, got '
-                             f'{self.max_hue_distance!r}')
-        if not 0.0 <= self.min_blob_fraction < 0.1:
-            raise ValueError(f'min_blob_fraction must be in [0, 0.1), got '
-                             f'{self.min_blob_fraction!r}')
-        if isinstance(self.min_blob_pixels, bool) or not isinstance(
-                self.min_blob_pixels, int) or self.min_blob_pixels < 1:
-            raise ValueError(f'min_blob_pixels must be an int >= 1, got '
-                             f'{self.min_blob_pixels!r}')
-
-    def min_area(self, height: int, width: int) -> int:
-        """Smallest blob in an image of height x width, pixels."""
-        return max(self.min_blob_pixels, int(round(self.min_blob_fraction * height * width)))
-
-
-_CHROMATIC = tuple(name for name in sorted(COLORS)
-                   if colorsys.rgb_to_hsv(*COLORS[name][:3])[1] > 0.3)
-_HUES = np.array([360.0 * colorsys.rgb_to_hsv(*COLORS[name][:3])[0] for name in _CHROMATIC])
-
-
-def to_hsv(image: np.ndarray) -> np.ndarray:
-    """HSV float32 [H, W, 3] of an RGB uint8 image: hue in degrees [0, 360), s and v in [0, 1]."""
-    hsv = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2HSV_FULL).astype(np.float32)
-    hsv[..., 0] *= 360.0 / 256.0
-    hsv[..., 1:] /= 255.0
-    return hsv
-
-
-def color_mask(hsv: np.ndarray, color: str,
-               config: SegmentationConfig = SegmentationConfig()) -> np.ndarray:
-    """Bool mask [H, W] of the pixels of ``color`` in an HSV image from :func:`to_hsv`.
-
-    Raises:
-        ValueError: ``color`` is not a scene colour.
-
-    """
-    if color not in COLORS:
-        raise ValueError(f'unknown colour {color!r} (known: {", ".join(sorted(COLORS))})')
-    hue, saturation, value = hsv[..., 0], hsv[..., 1], hsv[..., 2]
-    if color not in _CHROMATIC:
-        return (saturation <= config.white_max_saturation) & (value >= config.white_min_value)
-    distance = np.abs(hue[..., None] - _HUES)
-    distance = np.minimum(distance, 360.0 - distance)
-    nearest = np.argmin(distance, axis=-1)
-    index = _CHROMATIC.index(color)
-    minimum = config.orange_min_saturation if color == 'orange' else config.min_saturation
-    return ((nearest == index) & (distance[..., index] <= config.max_hue_distance)
-            & (saturation >= minimum) & (value >= config.min_value))
-
-
-@dataclass(frozen=True)
-class Blob:
-    """A connected region of a mask.
-
-    Attributes:
-        area: pixels.
-        centroid: (u, v) pixels.
-        bbox: (u0, v0, width, height) pixels.
-
-    """
-
-    area: int
-    centroid: Tuple[float, float]
-    bbox: Tuple[int, int, int, int]
-
-
-def find_blobs(mask: np.ndarray, min_area: int = 1) -> List[Blob]:
-    """Return the connected components (8-connected) of a bool mask [H, W], largest first."""
-    count, _, stats, centroids = cv2.connectedComponentsWithStats(
-        mask.astype(np.uint8), connectivity=8)
-    blobs = [Blob(int(stats[i, cv2.CC_STAT_AREA]),
-                  (float(centroids[i, 0]), float(centroids[i, 1])),
-                  tuple(int(x) for x in stats[i, :4]))
-             for i in range(1, count) if stats[i, cv2.CC_STAT_AREA] >= min_area]
-    return sorted(blobs, key=lambda blob: -blob.area)
-
-
-# -- geometry -------------------------------------------------------------------------
-
-
-def pixel_rays(calibration: CameraCalibration,
-               pixels: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """Rays of pixels [..., 2] (u, v): origin [3] and unit directions [..., 3], base frame."""
-    pixels = np.asarray(pixels, dtype=np.float64)
-    local = np.stack([(pixels[..., 0] - calibration.cx) / calibration.fx,
-                      (pixels[..., 1] - calibration.cy) / calibration.fy,
-                      np.ones(pixels.shape[:-1])], axis=-1)
-    directions = local @ calibration.pose[:3, :3].T
-    directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
-    return calibration.pose[:3, 3].copy(), directions
-
-
-def backproject_to_plane(calibration: CameraCalibration, pixels: np.ndarray,
-                         height: float) -> np.ndarray:
-    """Base-frame points [..., 3] where the rays of pixels [..., 2] meet the plane z = height.
-
-    Rays that do not go down to the plane (parallel or pointing away) give NaN.
-    """
-    origin, directions = pixel_rays(calibration, pixels)
-    dz = directions[..., 2]
-    with np.errstate(divide='ignore', invalid='ignore'):
-        scale = (height - origin[2]) / dz
-    scale = np.where((np.abs(dz) > 1e-9) & (scale > 0), scale, np.nan)
-    return origin + scale[..., None] * directions
-
-
-def triangulate(origins: Sequence[np.ndarray],
-                directions: Sequence[np.ndarray]) -> Tuple[np.ndarray, float]:
-    """Least-squares point [3] nearest to two or more rays, and its RMS distance to them (m).
-
-    Raises:
-        ValueError: fewer than two rays, or (nearly) parallel rays.
-
-    """
-    if len(origins) < 2 or len(origins) != len(directions):
-        raise ValueError(f'need two or more rays, got {len(origins)}')
-    system = np.zeros((3, 3))
-    rhs = np.zeros(3)
-    projectors = []
-    for origin, direction in zip(origins, directions):
-        direction = np.asarray(direction, dtype=np.float64)
-        direction = direction / np.linalg.norm(direction)
-        projector = np.eye(3) - np.outer(direction, direction)
-        projectors.append((projector, np.asarray(origin, dtype=np.float64)))
-        system += projector
-        rhs += projector @ origin
-    if np.linalg.cond(system) > 1e8:
-        raise ValueError('the rays are (nearly) parallel')
-    point = np.linalg.solve(system, rhs)
-    residual = math.sqrt(np.mean([float(np.sum((p @ (point - o)) ** 2))
-                                  for p, o in projectors]))
-    return point, residual
-
-
-# -- the arm in the images --------------------------------------------------------------
-
-
-# -- estimates ------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -391,52 +106,6 @@ class Footprint:
 
 
 @dataclass(frozen=True)
-class HandEyeCalibration:
-    """Where the wrist camera sits on the hand (a rig's hand-eye calibration).
-
-    The camera looks along the flange's +z axis, tilted by ``tilt_deg`` towards the
-    fingers, with image right = flange -y; the fingers appear at the bottom.
-
-    Attributes:
-        position: (x, y, z) of the optical centre in the flange frame, m.
-        tilt_deg: tilt of the optical axis towards the fingers, degrees.
-        fovy_deg: vertical field of view, degrees.
-
-    """
-
-    position: Tuple[float, float, float] = (-0.09, 0.0, 0.08)
-    tilt_deg: float = 28.0
-    fovy_deg: float = 75.0
-
-    def __post_init__(self) -> None:
-        """Validate the numbers."""
-        if len(self.position) != 3 or not all(abs(float(v)) < 0.5 for v in self.position):
-            raise ValueError(f'position must be 3 numbers within 0.5 m, got {self.position!r}')
-        if not -80.0 <= self.tilt_deg <= 80.0:
-            raise ValueError(f'tilt_deg must be in [-80, 80], got {self.tilt_deg!r}')
-        if not 10.0 <= self.fovy_deg <= 150.0:
-            raise ValueError(f'fovy_deg must be in [10, 150], got {self.fovy_deg!r}')
-
-    def optical_in_flange(self) -> np.ndarray:
-        """Pose [4, 4] of the optical frame (x right, y down, z forward) in the flange frame."""
-        tilt = math.radians(self.tilt_deg)
-        x_axis = np.array([0.0, -1.0, 0.0])
-        up = np.array([-math.cos(tilt), 0.0, math.sin(tilt)])
-        forward = np.cross(up, x_axis)
-        pose = np.eye(4)
-        pose[:3, :3] = np.stack([x_axis, -up, forward], axis=1)
-        pose[:3, 3] = self.position
-        return pose
-
-    def calibration(self, flange: np.ndarray, width: int, height: int) -> CameraCalibration:
-        """Wrist calibration of an image of width x height with the flange at ``flange`` [4, 4]."""
-        focal = 0.5 * height / math.tan(math.radians(self.fovy_deg) / 2)
-        return CameraCalibration(width=width, height=height, fx=focal, fy=focal,
-                                 cx=(width - 1) / 2, cy=(height - 1) / 2,
-                                 pose=flange @ self.optical_in_flange())
-
-
-@dataclass(frozen=True)
 class PerceptionConfig:
     """How the views are read and fused.
 
@@ -474,16 +143,6 @@ class PerceptionConfig:
             raise ValueError(f'candidates must be an int in [1, 10], got {self.candidates!r}')
         if not isinstance(self.mask_robot, bool):
             raise ValueError(f'mask_robot must be a bool, got {self.mask_robot!r}')
-
-
-def object_color(name: str) -> str:
-    """Colour of an object name: a block colour is itself; 'bowl' is 'white', etc."""
-    if name in OBJECT_COLORS:
-        return OBJECT_COLORS[name]
-    if name in COLORS:
-        return name
-    raise ValueError(f'unknown object {name!r} (a colour of {", ".join(sorted(COLORS))} '
-                     f'or one of {", ".join(OBJECT_COLORS)})')
 
 
 def object_height(name: str) -> float:
@@ -543,7 +202,7 @@ class Perception:
         """
         q = observation.joint_position if joints is None else np.asarray(joints)
         links = None
-        if self._config.mask_robot and any(object_color(n) not in _CHROMATIC for n in names):
+        if self._config.mask_robot and any(object_color(n) not in CHROMATIC_COLORS for n in names):
             links = self._kinematics.link_matrices(q)
         result: Dict[str, Dict[str, np.ndarray]] = {}
         for view in views:
@@ -559,7 +218,7 @@ class Perception:
             for name in names:
                 color = object_color(name)
                 mask = color_mask(hsv, color, self._config.segmentation)
-                if blank is not None and color not in _CHROMATIC:
+                if blank is not None and color not in CHROMATIC_COLORS:
                     # Only white objects can be taken for the (white) arm links.
                     mask &= ~blank
                 masks[name] = mask

@@ -25,8 +25,9 @@ from typing import List, Mapping, Optional, Sequence
 import numpy as np
 
 from ctrl_world_ros.policies.base import PolicyObservation
-from ctrl_world_ros.policies.perception import (
-    ObjectEstimate, ParsedInstruction, Perception, project_points)
+from ctrl_world_ros.policies.instructions import ParsedInstruction
+from ctrl_world_ros.policies.perception import ObjectEstimate, Perception
+from ctrl_world_ros.robot.camera import project_points
 from ctrl_world_ros.sim.tasks import SIDES, SIZES
 from ctrl_world_ros.sim.vocabulary import BLOCK_COLORS, NOVEL_BLOCK_COLORS
 

@@ -37,10 +37,11 @@ import zlib
 import numpy as np
 
 from ctrl_world_ros.policies.base import ACTION_DIM, Policy, PolicyObservation
+from ctrl_world_ros.policies.instructions import (
+    BLOCK_GOAL, parse_instruction, ParsedInstruction)
 from ctrl_world_ros.policies.motion import MotionConfig, MotionController, yaw_of
 from ctrl_world_ros.policies.perception import (
-    BLOCK_GOAL, EXTERIOR_VIEWS, ObjectEstimate, parse_instruction, ParsedInstruction,
-    Perception, PerceptionConfig, WRIST_VIEW)
+    EXTERIOR_VIEWS, ObjectEstimate, Perception, PerceptionConfig, WRIST_VIEW)
 from ctrl_world_ros.policies.referring import BLOCK_NAMES, find_blocks, resolve_target
 from ctrl_world_ros.robot.description import ARM_DOF, DROID_RESET_POSE
 from ctrl_world_ros.sim.vocabulary import BLOCK_COLORS

@@ -6,7 +6,7 @@ import pytest
 from ctrl_world_ros.policies.blob_features import (
     blob_feature_series, blob_features, FEATURE_COLORS, feature_count, label_colors,
     PLANE_SCALE)
-from ctrl_world_ros.policies.perception import color_mask, to_hsv
+from ctrl_world_ros.policies.segmentation import color_mask, to_hsv
 from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
 from ctrl_world_ros.sim.vocabulary import BLOCK_COLORS, COLORS, NOVEL_BLOCK_COLORS
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from ctrl_world_ros.policies.base import PolicyObservation
-from ctrl_world_ros.policies.perception import (
-    ObjectEstimate, parse_instruction, ParsedInstruction, Perception)
+from ctrl_world_ros.policies.instructions import parse_instruction, ParsedInstruction
+from ctrl_world_ros.policies.perception import ObjectEstimate, Perception
 from ctrl_world_ros.policies.referring import (
     apparent_sizes, BLOCK_NAMES, BlockInstance, find_blocks, locate_target, match_blocks,
     resolve_target)

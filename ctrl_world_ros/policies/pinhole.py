@@ -1,0 +1,114 @@
+"""Pinhole geometry with a :class:`CameraCalibration`: rays, the table plane, triangulation.
+
+A calibration's pose is the optical frame (x right, y down, z forward) in the robot base
+frame; :func:`ctrl_world_ros.robot.camera.project_points` projects points into it.
+:class:`HandEyeCalibration` places the wrist camera on the hand.
+"""
+
+from dataclasses import dataclass
+import math
+from typing import Sequence, Tuple
+
+import numpy as np
+
+from ctrl_world_ros.policies.base import CameraCalibration
+
+
+def pixel_rays(calibration: CameraCalibration,
+               pixels: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Rays of pixels [..., 2] (u, v): origin [3] and unit directions [..., 3], base frame."""
+    pixels = np.asarray(pixels, dtype=np.float64)
+    local = np.stack([(pixels[..., 0] - calibration.cx) / calibration.fx,
+                      (pixels[..., 1] - calibration.cy) / calibration.fy,
+                      np.ones(pixels.shape[:-1])], axis=-1)
+    directions = local @ calibration.pose[:3, :3].T
+    directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
+    return calibration.pose[:3, 3].copy(), directions
+
+
+def backproject_to_plane(calibration: CameraCalibration, pixels: np.ndarray,
+                         height: float) -> np.ndarray:
+    """Base-frame points [..., 3] where the rays of pixels [..., 2] meet the plane z = height.
+
+    Rays that do not go down to the plane (parallel or pointing away) give NaN.
+    """
+    origin, directions = pixel_rays(calibration, pixels)
+    dz = directions[..., 2]
+    with np.errstate(divide='ignore', invalid='ignore'):
+        scale = (height - origin[2]) / dz
+    scale = np.where((np.abs(dz) > 1e-9) & (scale > 0), scale, np.nan)
+    return origin + scale[..., None] * directions
+
+
+def triangulate(origins: Sequence[np.ndarray],
+                directions: Sequence[np.ndarray]) -> Tuple[np.ndarray, float]:
+    """Least-squares point [3] nearest to two or more rays, and its RMS distance to them (m).
+
+    Raises:
+        ValueError: fewer than two rays, or (nearly) parallel rays.
+
+    """
+    if len(origins) < 2 or len(origins) != len(directions):
+        raise ValueError(f'need two or more rays, got {len(origins)}')
+    system = np.zeros((3, 3))
+    rhs = np.zeros(3)
+    projectors = []
+    for origin, direction in zip(origins, directions):
+        direction = np.asarray(direction, dtype=np.float64)
+        direction = direction / np.linalg.norm(direction)
+        projector = np.eye(3) - np.outer(direction, direction)
+        projectors.append((projector, np.asarray(origin, dtype=np.float64)))
+        system += projector
+        rhs += projector @ origin
+    if np.linalg.cond(system) > 1e8:
+        raise ValueError('the rays are (nearly) parallel')
+    point = np.linalg.solve(system, rhs)
+    residual = math.sqrt(np.mean([float(np.sum((p @ (point - o)) ** 2))
+                                  for p, o in projectors]))
+    return point, residual
+
+
+@dataclass(frozen=True)
+class HandEyeCalibration:
+    """Where the wrist camera sits on the hand (a rig's hand-eye calibration).
+
+    The camera looks along the flange's +z axis, tilted by ``tilt_deg`` towards the
+    fingers, with image right = flange -y; the fingers appear at the bottom.
+
+    Attributes:
+        position: (x, y, z) of the optical centre in the flange frame, m.
+        tilt_deg: tilt of the optical axis towards the fingers, degrees.
+        fovy_deg: vertical field of view, degrees.
+
+    """
+
+    position: Tuple[float, float, float] = (-0.09, 0.0, 0.08)
+    tilt_deg: float = 28.0
+    fovy_deg: float = 75.0
+
+    def __post_init__(self) -> None:
+        """Validate the numbers."""
+        if len(self.position) != 3 or not all(abs(float(v)) < 0.5 for v in self.position):
+            raise ValueError(f'position must be 3 numbers within 0.5 m, got {self.position!r}')
+        if not -80.0 <= self.tilt_deg <= 80.0:
+            raise ValueError(f'tilt_deg must be in [-80, 80], got {self.tilt_deg!r}')
+        if not 10.0 <= self.fovy_deg <= 150.0:
+            raise ValueError(f'fovy_deg must be in [10, 150], got {self.fovy_deg!r}')
+
+    def optical_in_flange(self) -> np.ndarray:
+        """Pose [4, 4] of the optical frame (x right, y down, z forward) in the flange frame."""
+        tilt = math.radians(self.tilt_deg)
+        x_axis = np.array([0.0, -1.0, 0.0])
+        up = np.array([-math.cos(tilt), 0.0, math.sin(tilt)])
+        forward = np.cross(up, x_axis)
+        pose = np.eye(4)
+        pose[:3, :3] = np.stack([x_axis, -up, forward], axis=1)
+        pose[:3, 3] = self.position
+        return pose
+
+    def calibration(self, flange: np.ndarray, width: int, height: int) -> CameraCalibration:
+        """Wrist calibration of an image of width x height with the flange at ``flange`` [4, 4]."""
+        focal = 0.5 * height / math.tan(math.radians(self.fovy_deg) / 2)
+        return CameraCalibration(width=width, height=height, fx=focal, fy=focal,
+                                 cx=(width - 1) / 2, cy=(height - 1) / 2,
+                                 pose=flange @ self.optical_in_flange())
