@@ -3,7 +3,7 @@
 :func:`lerobot_demonstrations` reads a LeRobot v2.0 / v2.1 dataset with DROID keys (the
 ``openpi_droid`` convention that :func:`~ctrl_world_ros.improvement.loop.export_rollouts`
 writes, or ``droid_1.0.1``) into the in-memory episodes that
-:func:`~ctrl_world_ros.training.bc.load_demonstrations` takes. :func:`finetune_policy`
+:func:`~ctrl_world_ros.training.demonstrations.load_demonstrations` takes. :func:`finetune_policy`
 fine-tunes a saved :class:`~ctrl_world_ros.policies.bc.BCPolicy` on them (optionally
 mixed with replayed MCAP demonstrations, e.g. the policy's original training data) and
 saves the result; a folder that already holds a policy fine-tuned from the same inputs
@@ -25,7 +25,8 @@ from ctrl_world_ros.data.lerobot import LOCK_NAME, read_lerobot
 from ctrl_world_ros.data.lerobot_features import KEY_CONVENTIONS, LeRobotFormatError
 from ctrl_world_ros.policies.bc import (
     CONFIG_FILE, load_bc, METADATA_FILE, save_bc, VIEWS, WEIGHTS_FILE, with_vocabulary)
-from ctrl_world_ros.training.bc import BCTrainConfig, load_demonstrations, train_bc
+from ctrl_world_ros.training.bc import BCTrainConfig, train_bc
+from ctrl_world_ros.training.demonstrations import load_demonstrations
 
 PathLike = Union[str, Path]
 FINETUNE_KEY = 'finetune'

@@ -52,7 +52,7 @@ from ctrl_world_ros.rollout.session import observation_from_episode
 from ctrl_world_ros.rollout.settings import SetupError
 from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
 from ctrl_world_ros.sim.tasks import check_task_name
-from ctrl_world_ros.training.bc import read_demonstration
+from ctrl_world_ros.training.demonstrations import read_demonstration
 
 PathLike = Union[str, Path]
 ROLLOUTS_FILE = 'rollouts.jsonl'
@@ -444,7 +444,7 @@ def read_rollouts(out: PathLike, use_human_labels: bool = True) -> List[dict]:
 
 
 def rollout_episode(out: PathLike, record: Mapping) -> Dict[str, object]:
-    """Return a rollout's policy part as an in-memory episode (as ``training.bc`` reads).
+    """Return a rollout's policy part as an in-memory episode (as demonstrations are read).
 
     Keys: ``images`` (view -> [N, H, W, 3] uint8), ``joints`` [N, 7] rad, ``gripper`` [N]
     (0 open .. 1 closed), ``actions`` [N, 8] (DROID-normalised joint velocities + gripper),

@@ -26,7 +26,8 @@
 
 :class:`BCPolicy` runs a network as a :class:`~ctrl_world_ros.policies.base.Policy`;
 :func:`save_bc` / :func:`load_bc` write and read a checkpoint folder (``config.json``,
-``model.safetensors``, ``metadata.json``; no pickle). Training: ``training/bc.py``.
+``model.safetensors``, ``metadata.json``; no pickle). Training: ``training/bc.py``; demonstrations:
+``training/demonstrations.py``.
 """
 
 from dataclasses import asdict, dataclass

@@ -13,8 +13,8 @@ from ctrl_world_ros.bag.rewrite import set_episode_outcome
 from ctrl_world_ros.cli.improve_experiment import add_command, config_from_args
 from ctrl_world_ros.data.lerobot import read_lerobot
 from ctrl_world_ros.evaluation.policy_eval import Judgement, read_results
-from ctrl_world_ros.improvement.experiment import (
-    ExperimentConfig, fisher_test, NO_KEPT, run_experiment, TEST_NAME)
+from ctrl_world_ros.improvement.experiment import ExperimentConfig, NO_KEPT, run_experiment
+from ctrl_world_ros.improvement.experiment_statistics import TEST_NAME
 from ctrl_world_ros.improvement.finetune import finetuned_fingerprint
 from ctrl_world_ros.improvement.loop import read_rollouts
 from ctrl_world_ros.policies.bc import BCConfig, BCNetwork, load_bc, save_bc, WEIGHTS_FILE
@@ -197,13 +197,6 @@ def test_nothing_kept_means_no_after_but_the_unfiltered_control_runs(experiment,
     assert len(read_lerobot(out / 'dataset_unfiltered')) == 2
     assert finetuned_fingerprint(out / 'policy_unfiltered') is not None
     assert NO_KEPT in (out / 'report.md').read_text()
-
-
-def test_fisher_test_of_a_clear_improvement():
-    result = fisher_test((9, 10), (1, 10))
-    assert result['difference'] == pytest.approx(0.8)
-    assert result['p_value'] < 0.01 and result['p_value_greater'] < result['p_value']
-    assert fisher_test((3, 10), (0, 0)) is None
 
 
 def test_the_simulator_control_is_marked_as_such(base, tmp_path):

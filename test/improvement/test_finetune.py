@@ -11,7 +11,8 @@ from ctrl_world_ros.data.lerobot_writer import LeRobotWriter
 from ctrl_world_ros.improvement.finetune import (
     FINETUNE_KEY, finetune_policy, finetuned_fingerprint, lerobot_demonstrations)
 from ctrl_world_ros.policies.bc import BCConfig, BCNetwork, load_bc, save_bc, WEIGHTS_FILE
-from ctrl_world_ros.training.bc import BCTrainConfig, DemoFilter
+from ctrl_world_ros.training.bc import BCTrainConfig
+from ctrl_world_ros.training.demonstrations import DemoFilter
 
 TINY = BCConfig(image_height=24, image_width=32, chunk=8, execute=8, channels=(8, 16),
                 view_features=8, hidden=32, word_dim=8,

@@ -14,8 +14,9 @@ from ctrl_world_ros.policies.bc import BCConfig, BCNetwork, BCPolicy
 from ctrl_world_ros.policies.blob_features import blob_feature_series, FEATURE_COLORS
 from ctrl_world_ros.robot.description import finger_to_gripper
 from ctrl_world_ros.training.bc import (
-    augment_images, bc_losses, BCTrainConfig, chunk_targets, DemoFilter, load_demonstrations,
-    read_demonstration, split_episodes, train_bc)
+    augment_images, bc_losses, BCTrainConfig, split_episodes, train_bc)
+from ctrl_world_ros.training.demonstrations import (
+    chunk_targets, DemoFilter, load_demonstrations, read_demonstration)
 
 TINY = BCConfig(image_height=12, image_width=20, chunk=8, execute=8, channels=(8, 16),
                 view_features=8, hidden=32, word_dim=8)
