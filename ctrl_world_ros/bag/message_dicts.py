@@ -12,7 +12,7 @@ from typing import Dict, Mapping, Optional, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-NS_PER_S = 1_000_000_000
+from ctrl_world_ros.robot.actions import NS_PER_S
 
 
 def stamp(time_ns: int) -> Dict[str, int]:

@@ -19,8 +19,8 @@ from ctrl_world_ros.bag.episode_reader import RawMessage, TopicInfo
 from ctrl_world_ros.bag.errors import TopicError
 from ctrl_world_ros.bag.qos import INFINITE_NS, qos_preset, QosProfile
 from ctrl_world_ros.bag.topics import CLOCK, CLOCK_TYPE
+from ctrl_world_ros.robot.actions import NS_PER_S
 
-NS_PER_S = 1_000_000_000
 DEFAULT_MIN_QUEUE_DEPTH = 100
 """Publisher queue depth at least this deep: a player publishes whole chunks in bursts."""
 

@@ -126,13 +126,7 @@ class Supervisor:
 
     def _forward(self, signum: int) -> None:
         name = signal.Signals(signum).name
-        for running in self._running.values():
-            if running.process.poll() is None:
-                running.signals.append(signum)
-                try:
-                    os.killpg(running.process.pid, signum)
-                except ProcessLookupError:
-                    pass
+        self._signal_all(signum)
         self.say(f'{name}: forwarded to {self._alive_names() or "no process"}')
 
     def _alive_names(self) -> List[str]:

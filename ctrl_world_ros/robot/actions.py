@@ -32,6 +32,14 @@ CONTROL_HZ = 15.0
 RAD_PER_S_PER_UNIT = MAX_JOINT_DELTA_RAD * CONTROL_HZ
 """Commanded target rate of one normalised velocity unit: 0.2 rad / (1/15 s) = 3 rad/s."""
 
+NS_PER_S = 1_000_000_000
+"""Nanoseconds per second (stamps and log times are integer ns)."""
+
+
+def step_time_ns(start_ns: int, step: int) -> int:
+    """Return the time of control step ``step`` of an episode starting at ``start_ns``, ns."""
+    return int(start_ns) + int(round(step * NS_PER_S / CONTROL_HZ))
+
 
 def _check_array(x: np.ndarray, name: str, last_dims: Tuple[int, ...]) -> np.ndarray:
     """Return ``x`` as float64 after checking its last dimension and finiteness."""

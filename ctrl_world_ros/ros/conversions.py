@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Header
 
+from ctrl_world_ros.robot.actions import NS_PER_S
 from ctrl_world_ros.robot.camera import (  # noqa: F401 (part of this module's interface)
     HORIZONTAL_FOV_DEG, pinhole_intrinsics)
 from ctrl_world_ros.rollout.command_messages import (  # noqa: F401 (as above)
@@ -25,8 +26,6 @@ from ctrl_world_ros.rollout.command_messages import (  # noqa: F401 (as above)
 
 ENCODINGS = ('rgb8', 'bgra8')
 """Image encodings the node publishes."""
-
-NS_PER_S = 1_000_000_000
 
 
 def stamp(time_ns: int) -> Time:

@@ -53,17 +53,16 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from ctrl_world_ros.policies.base import check_action_chunk, Policy, PolicyObservation
 from ctrl_world_ros.policies.registry import make_policy
-from ctrl_world_ros.robot.actions import ARM_DOF, CONTROL_HZ
+from ctrl_world_ros.robot.actions import ARM_DOF, CONTROL_HZ, NS_PER_S
 from ctrl_world_ros.robot.description import finger_to_gripper, RobotDescription
 from ctrl_world_ros.ros import conversions
 from ctrl_world_ros.ros.node_config import SetupError
 from ctrl_world_ros.ros.policy_client_config import load_calibration_file, PolicyClientConfig
 from ctrl_world_ros.ros.robot_interface import (
     declare_config, exit_process, latched_qos, print_to_stderr, run_guarded, SHUTDOWN_WAIT_S,
-    spin_until_shutdown, WarningThrottle)
+    spin_until_shutdown, start_node, WarningThrottle)
 
 NODE_NAME = 'policy_client_node'
-NS_PER_S = 1_000_000_000
 STEP_NS = NS_PER_S / CONTROL_HZ
 """One control step, ns (not an integer: step k is at start + round(k * STEP_NS))."""
 STATE_DEPTH = 256
@@ -664,23 +663,9 @@ def run(args: Optional[Sequence[str]] = None, policy: Optional[Policy] = None) -
     ``policy`` runs a policy object instead of the ``policy`` parameter's spec.
     """
     rclpy.init(args=args)
-    try:
-        node = PolicyClientNode(policy)
-    except SetupError as error:
-        rclpy.logging.get_logger(NODE_NAME).fatal(f'cannot start: {error}')
-        rclpy.try_shutdown()
-        return 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        rclpy.try_shutdown()
-        return 0
-    except Exception as error:  # anything else at start-up: say what, exit non-zero
-        if not rclpy.ok():  # a signal came during the start-up: a clean shutdown
-            rclpy.try_shutdown()
-            return 0
-        rclpy.logging.get_logger(NODE_NAME).fatal(
-            f'cannot start: {type(error).__name__}: {error}')
-        rclpy.try_shutdown()
-        return 1
+    node, code = start_node(lambda: PolicyClientNode(policy), NODE_NAME)
+    if node is None:
+        return code
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     code = 0

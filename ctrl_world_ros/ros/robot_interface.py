@@ -59,7 +59,7 @@ import yaml
 from ctrl_world_ros.bag.episode_metadata import EpisodeMetadata
 from ctrl_world_ros.bag.qos import QosProfile
 from ctrl_world_ros.bag.recovery import recover_folder
-from ctrl_world_ros.robot.actions import CONTROL_HZ
+from ctrl_world_ros.robot.actions import CONTROL_HZ, NS_PER_S, step_time_ns
 from ctrl_world_ros.robot.description import gripper_to_finger, RobotDescription
 from ctrl_world_ros.rollout.cancellation import PredictionCancelled
 from ctrl_world_ros.rollout.command_buffer import (
@@ -89,7 +89,6 @@ condition before the executor has registered its own and shut the context down a
 executor checked it: ``executor.spin()`` then waits forever (seen on the busy development
 machine). :func:`spin_until_shutdown` never waits longer than this.
 """
-NS_PER_S = 1_000_000_000
 Message = Any
 """A ROS message instance."""
 
@@ -97,11 +96,6 @@ Message = Any
 def output_queue_depth(chunk_steps: int) -> int:
     """Return the depth of every output publisher: two chunks' worth of steps, at least 30."""
     return max(2 * chunk_steps, OUTPUT_QUEUE_MIN_DEPTH)
-
-
-def step_time_ns(start_ns: int, step: int) -> int:
-    """Return the sim time of control step ``step`` of an episode starting at ``start_ns``."""
-    return int(start_ns) + int(round(step * NS_PER_S / CONTROL_HZ))
 
 
 def output_qos(depth: int) -> QoSProfile:
@@ -903,6 +897,30 @@ def exit_process(code: int) -> NoReturn:
     exit_now(code)
 
 
+def start_node(node_class: Callable[[], Node], node_name: str) -> Tuple[Optional[Node], int]:
+    """Construct a node after ``rclpy.init``; return (node, 0), or (None, exit status).
+
+    A :class:`SetupError` or another exception at start-up is logged as fatal (status
+    1); SIGINT / SIGTERM during the start-up is a clean shutdown (status 0). Without a
+    node, rclpy is shut down.
+    """
+    try:
+        return node_class(), 0
+    except SetupError as error:
+        rclpy.logging.get_logger(node_name).fatal(f'cannot start: {error}')
+        code = 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 0
+    except Exception as error:  # anything else at start-up: say what, exit non-zero
+        code = 0
+        if rclpy.ok():  # not a signal during the start-up (that is a clean shutdown)
+            rclpy.logging.get_logger(node_name).fatal(
+                f'cannot start: {type(error).__name__}: {error}')
+            code = 1
+    rclpy.try_shutdown()
+    return None, code
+
+
 def run_node(node_class: Callable[[], Node], node_name: str,
              args: Optional[Sequence[str]] = None) -> int:
     """Run a robot node until SIGINT / SIGTERM; return 0, or 1 when it cannot start.
@@ -911,23 +929,9 @@ def run_node(node_class: Callable[[], Node], node_name: str,
     also during start-up. A node's ``main`` hands the status to :func:`exit_process`.
     """
     rclpy.init(args=args)
-    try:
-        node = node_class()
-    except SetupError as error:
-        rclpy.logging.get_logger(node_name).fatal(f'cannot start: {error}')
-        rclpy.try_shutdown()
-        return 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        rclpy.try_shutdown()
-        return 0
-    except Exception as error:  # anything else at start-up: say what, exit non-zero
-        if not rclpy.ok():  # a signal came during the start-up: a clean shutdown
-            rclpy.try_shutdown()
-            return 0
-        rclpy.logging.get_logger(node_name).fatal(
-            f'cannot start: {type(error).__name__}: {error}')
-        rclpy.try_shutdown()
-        return 1
+    node, code = start_node(node_class, node_name)
+    if node is None:
+        return code
     executor = MultiThreadedExecutor(num_threads=3)
     executor.add_node(node)
     try:

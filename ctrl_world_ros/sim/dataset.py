@@ -31,6 +31,7 @@ from ctrl_world_ros.bag import message_dicts as msg
 from ctrl_world_ros.bag import topics as T
 from ctrl_world_ros.bag.episode_metadata import EpisodeMetadata
 from ctrl_world_ros.bag.episode_writer import EpisodeWriter
+from ctrl_world_ros.robot.actions import step_time_ns as control_step_time_ns
 from ctrl_world_ros.robot.description import DROID_CONTROL_HZ, gripper_to_finger
 from ctrl_world_ros.sim.behaviours import (
     Behaviour, BehaviourConfig, BEHAVIOURS, DEFAULT_MIX, make_behaviour)
@@ -46,7 +47,6 @@ SIM_METADATA_NAME = 'ctrl_world_sim'
 
 IMAGE_TOPICS = dict(zip(VIEWS, T.IMAGE_TOPICS))
 CAMERA_INFO_TOPICS = dict(zip(VIEWS, T.CAMERA_INFO_TOPICS))
-NS_PER_S = 1_000_000_000
 
 
 def episode_file_name(index: int) -> str:
@@ -56,7 +56,7 @@ def episode_file_name(index: int) -> str:
 
 def step_time_ns(step: int) -> int:
     """Return the sim time of control step ``step`` (15 Hz from 0), ns."""
-    return int(round(step * NS_PER_S / DROID_CONTROL_HZ))
+    return control_step_time_ns(0, step)
 
 
 @dataclass(frozen=True)
