@@ -19,7 +19,9 @@ The model integrates, per joint-space state (q, w = dq/dt),
   below its friction sticks (the dead zone of small commands);
 - ``tau_payload = J_p^T (0, 0, -F) + tau_0``: an uncompensated weight F at a point of
   the tool axis (makes lifting slower than lowering) and constant joint torque
-  offsets ``tau_0`` (gravity-model and cable errors);
+  offsets ``tau_0`` (gravity-model and cable errors), optionally affine in the joint
+  positions, ``tau_0 + B (q - q_ready)`` (the gravity-model error linearised about
+  the Franka ready pose :data:`READY_POSE`, ``pose_bias``);
 - optionally a per-joint acceleration limit ``a_max`` (a smooth saturation of the
   velocity change per substep).
 
@@ -85,13 +87,22 @@ PRIOR: Dict[str, Tuple[float, int]] = {
     'payload_offset': (0.1, 1),
     'torque_bias': (0.0, ARM_DOF),
     'log_amax': (math.log(30.0), ARM_DOF),
+    'bias_gain': (0.0, ARM_DOF * ARM_DOF),
 }
 """Shared prior (initial value, size) of each parameter: stiffness per unit inertia in
 1/s^2, damping in 1/s, friction in rad/s^2 per unit inertia, metres, log values."""
 
+SHRUNK = ('log_kq', 'log_dq', 'log_fc', 'log_amax')
+"""Per-joint log parameters that ``ImpedanceFitConfig.shrink_weight`` pulls toward their
+mean over the joints (stiffness, damping and friction per unit inertia, the
+acceleration limit)."""
+
 _OPTIONAL = {'payload': ('force', 'payload_offset'), 'torque_bias': ('torque_bias',),
-             'acceleration_limit': ('log_amax',)}
+             'acceleration_limit': ('log_amax',), 'pose_bias': ('bias_gain',)}
 """Parameters that only a model with the named structure option uses."""
+
+READY_POSE = (0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4)
+"""The Franka ready pose, rad: the reference of the pose-dependent torque offsets."""
 
 GRIPPER_DELAYS = (0, 1, 2, 3)
 """Gripper command delays tried by :meth:`GripperModel.fit`, control steps."""
@@ -209,6 +220,9 @@ class ImpedanceConfig:
         payload: add an uncompensated weight at a point of the tool axis.
         torque_bias: add constant joint torque offsets.
         acceleration_limit: saturate each joint's acceleration at a fitted limit.
+        pose_bias: make the torque offsets affine in the joint positions (a fitted
+            7 x 7 gain about :data:`READY_POSE`, ridge-regularised by
+            ``ImpedanceFitConfig.pose_bias_weight``).
         frame_refresh: recompute the Jacobian and payload torque at the predicted
             position every this many control steps (0: only at the chunk start).
 
@@ -221,6 +235,7 @@ class ImpedanceConfig:
     payload: bool = True
     torque_bias: bool = True
     acceleration_limit: bool = False
+    pose_bias: bool = False
     frame_refresh: int = 5
 
     def __post_init__(self) -> None:
@@ -231,7 +246,7 @@ class ImpedanceConfig:
             raise ValueError(f'substeps must be an int >= 1, got {self.substeps!r}')
         if not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
             raise ValueError(f'warmup_steps must be an int >= 0, got {self.warmup_steps!r}')
-        for name in ('hybrid', 'payload', 'torque_bias', 'acceleration_limit'):
+        for name in ('hybrid', 'payload', 'torque_bias', 'acceleration_limit', 'pose_bias'):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f'{name} must be a bool, got {getattr(self, name)!r}')
         if not isinstance(self.frame_refresh, int) or self.frame_refresh < 0:
@@ -250,6 +265,11 @@ class ImpedanceFitConfig:
             rad (about the mean absolute error, smooth below s); 0 gives least squares.
         prior_weight: weight of the squared distance of the parameters to the shared
             prior (:data:`PRIOR`) added to the loss; 0 turns it off.
+        shrink_weight: weight of the squared spread of each per-joint log parameter
+            (:data:`SHRUNK`) about its mean over the joints added to the loss: the
+            joints' values are shrunk toward a common one; 0 turns it off.
+        pose_bias_weight: ridge weight of the squared pose-dependent torque gains
+            (``ImpedanceConfig.pose_bias``) added to the loss, on top of the prior.
         stride: start-step stride of the fit chunks.
         drop_halted: leave out chunks in which the controller was halted.
         episode_weights: weigh every episode the same in the loss (else every chunk).
@@ -259,6 +279,8 @@ class ImpedanceFitConfig:
     max_iterations: int = 200
     loss_scale: float = 0.002
     prior_weight: float = 1e-5
+    shrink_weight: float = 0.0
+    pose_bias_weight: float = 0.0
     stride: int = 3
     drop_halted: bool = True
     episode_weights: bool = True
@@ -270,8 +292,9 @@ class ImpedanceFitConfig:
                              f'{self.max_iterations!r}')
         if not self.loss_scale >= 0:
             raise ValueError(f'loss_scale must be >= 0, got {self.loss_scale!r}')
-        if not self.prior_weight >= 0:
-            raise ValueError(f'prior_weight must be >= 0, got {self.prior_weight!r}')
+        for name in ('prior_weight', 'shrink_weight', 'pose_bias_weight'):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f'{name} must be >= 0, got {getattr(self, name)!r}')
         if not isinstance(self.stride, int) or self.stride < 1:
             raise ValueError(f'stride must be an int >= 1, got {self.stride!r}')
         for name in ('drop_halted', 'episode_weights'):
@@ -328,9 +351,9 @@ class ImpedanceModel(torch.nn.Module):
         """
         return torch.exp(self.log_m - self.log_m.mean())
 
-    def _controller(self, frame: FlangeFrame) -> Tuple[torch.Tensor, torch.Tensor,
-                                                       torch.Tensor]:
-        """Stiffness K, damping D [M, 7, 7] and payload torque [M, 7] at M frames."""
+    def _controller(self, frame: FlangeFrame, q: torch.Tensor
+                    ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Stiffness K, damping D [M, 7, 7] and payload torque [M, 7] at M frames at q."""
         count = frame.jacobian.shape[0]
         stiffness = torch.diag(self.log_kq.exp()).expand(count, ARM_DOF, ARM_DOF)
         damping = torch.diag(self.log_dq.exp()).expand(count, ARM_DOF, ARM_DOF)
@@ -346,15 +369,18 @@ class ImpedanceModel(torch.nn.Module):
                 torque = -self.force * (linear + self.payload_offset * lever)[:, 2]
         if self.config.torque_bias:
             torque = torque + self.torque_bias
+        if self.config.pose_bias:
+            offset = q.to(torch.float64) - torch.tensor(READY_POSE, dtype=torch.float64)
+            torque = torque + offset @ self.bias_gain.reshape(ARM_DOF, ARM_DOF).T
         return stiffness, damping, torque
 
-    def segments(self, frame: FlangeFrame) -> Tuple[Segment, Segment]:
-        """Update matrices of the two segments of a control step, at M frames.
+    def segments(self, frame: FlangeFrame, q: torch.Tensor) -> Tuple[Segment, Segment]:
+        """Update matrices of the two segments of a control step, at M frames at q [M, 7].
 
         Semi-implicit Euler with step h: ``w+ = (M + h D)^-1 (M w + h (K e + tau))``,
         then friction and the acceleration limit; ``q+ = q + h w+``.
         """
-        stiffness, damping, torque = self._controller(frame)
+        stiffness, damping, torque = self._controller(frame, q)
         inertia = self.inertia()
         friction = self.log_fc.exp() / inertia
         accel = self.log_amax.exp() if self.config.acceleration_limit else None
@@ -411,7 +437,7 @@ class ImpedanceModel(torch.nn.Module):
         Returns positions [M, N, 7] after each command and the state (q, w, target)
         to continue from; ``state`` None starts with the warm-up (module doc).
         """
-        segments = self.segments(frame)
+        segments = self.segments(frame, q0)
         if state is None:
             state = self.initial_state(q0, commands[:, 0], segments)
         refresh = self.config.frame_refresh if self.config.hybrid else 0
@@ -422,7 +448,7 @@ class ImpedanceModel(torch.nn.Module):
                     self._fk = ForwardKinematics()
                 with torch.no_grad():  # the frame follows the prediction, not the gradient
                     moved = flange_frame(self._fk, state[0].detach())
-                segments = self.segments(moved)
+                segments = self.segments(moved, state[0].detach())
             state = self.control_step(state, commands[:, t], segments)
             out.append(state[0])
         return torch.stack(out, dim=1), state
@@ -432,13 +458,20 @@ class ImpedanceModel(torch.nn.Module):
         return {name: p.detach().cpu().numpy().tolist() for name, p in self.named_parameters()}
 
     def load_parameters_dict(self, params: Dict[str, object]) -> None:
-        """Set the parameters from :meth:`parameters_dict` output (shapes checked)."""
+        """Set the parameters from :meth:`parameters_dict` output (shapes checked).
+
+        A parameter the structure does not use may be absent (files written before it
+        existed); it keeps its prior value.
+        """
         expected = dict(self.named_parameters())
-        if set(params) != set(expected):
+        unused = {name for name, p in expected.items() if not p.requires_grad}
+        if not set(expected) - unused <= set(params) <= set(expected):
             raise ValueError(f'impedance parameters {sorted(params)} differ from the '
                              f'expected {sorted(expected)}')
         with torch.no_grad():
             for name, param in expected.items():
+                if name not in params:
+                    continue
                 value = torch.as_tensor(np.asarray(params[name], dtype=np.float64))
                 if value.shape != param.shape or not torch.all(torch.isfinite(value)):
                     raise ValueError(f'impedance parameter {name!r} has shape '
@@ -638,6 +671,12 @@ def _loss(model: ImpedanceModel, q0: torch.Tensor, commands: torch.Tensor,
         penalty = sum(torch.sum((p - PRIOR[name][0]) ** 2)
                       for name, p in model.named_parameters() if p.requires_grad)
         loss = loss + fit.prior_weight * penalty
+    if fit.shrink_weight > 0:
+        spread = sum(torch.sum((p - p.mean()) ** 2) for name, p in model.named_parameters()
+                     if name in SHRUNK and p.requires_grad)
+        loss = loss + fit.shrink_weight * spread
+    if fit.pose_bias_weight > 0 and model.bias_gain.requires_grad:
+        loss = loss + fit.pose_bias_weight * torch.sum(model.bias_gain ** 2)
     return loss
 
 

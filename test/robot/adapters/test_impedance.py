@@ -16,7 +16,8 @@ from ctrl_world_ros.robot.adapters.evaluation import joint_mae
 from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, fit_impedance_chunks,
                                                      GripperModel, halted_chunks,
                                                      ImpedanceConfig, ImpedanceFitConfig,
-                                                     ImpedanceModel, measure_command_phase)
+                                                     ImpedanceModel, measure_command_phase,
+                                                     READY_POSE)
 
 DECOUPLED = ImpedanceConfig(hybrid=False, payload=False)
 """Independent joints: each joint's stiffness, damping and friction are identifiable."""
@@ -281,3 +282,66 @@ def test_commands_arrive_near_the_end_of_a_step(droid_dir):
     clips = sorted((droid_dir / 'droid_new_setup').glob('annotation/*/*.json'))
     with pytest.raises(ValueError, match='no 15 Hz field'):
         measure_command_phase(clips[:1])
+
+
+# --- pose-dependent torque offsets, shrinkage ------------------------------------------
+
+def test_pose_bias_acts_away_from_the_ready_pose():
+    plain = ImpedanceModel(DECOUPLED)
+    posed = ImpedanceModel(ImpedanceConfig(hybrid=False, payload=False, pose_bias=True))
+    gain = np.zeros((7, 7))
+    gain[1, 1] = 40.0  # joint 2 pushed along its own offset from the ready pose
+    with torch.no_grad():
+        posed.bias_gain.copy_(torch.from_numpy(gain.ravel()))
+    ready = np.array(READY_POSE)
+    v = np.full((15, 7), 0.3)
+    np.testing.assert_allclose(ImpedanceAdapter(posed).predict(ready, v),
+                               ImpedanceAdapter(plain).predict(ready, v), atol=1e-12)
+    away = ready + np.array([0.0, 0.2, 0, 0, 0, 0, 0])
+    delta = ImpedanceAdapter(posed).predict(away, v) - ImpedanceAdapter(plain).predict(away, v)
+    assert delta[-1, 1] > 1e-3 and np.all(np.abs(np.delete(delta, 1, axis=1)) < 1e-12)
+
+
+def test_fit_with_pose_bias_learns_a_pose_dependent_load():
+    truth = ImpedanceModel(ImpedanceConfig(hybrid=False, payload=False, pose_bias=True))
+    gain = np.zeros((7, 7))
+    gain[1, 1], gain[3, 1] = 60.0, -40.0
+    with torch.no_grad():
+        truth.load_parameters_dict({**_true_model().parameters_dict(),
+                                    'bias_gain': gain.ravel().tolist()})
+    episodes = [_simulated_episode(ImpedanceAdapter(truth), seed) for seed in range(3)]
+    chunks = extract_chunks(episodes, stride=3)
+    fit = ImpedanceFitConfig(max_iterations=60, prior_weight=0.0)
+    errors = {}
+    for pose_bias in (False, True):
+        config = ImpedanceConfig(hybrid=False, payload=False, pose_bias=pose_bias)
+        model = fit_impedance_chunks(chunks, config, fit)
+        errors[pose_bias] = joint_mae(ImpedanceAdapter(model), extract_chunks(episodes))
+    assert errors[True] < 0.7 * errors[False]
+
+
+def test_files_without_the_pose_gains_still_load(tmp_path):
+    adapter = ImpedanceAdapter(ImpedanceModel(ImpedanceConfig()))
+    data = adapter.to_json()
+    del data['parameters']['bias_gain']  # written before the pose-dependent offsets
+    (tmp_path / 'old.json').write_text(json.dumps(data))
+    q0, v = np.zeros((2, 7)), np.full((2, 15, 7), 0.3)
+    np.testing.assert_array_equal(ImpedanceAdapter.load(tmp_path / 'old.json').predict(q0, v),
+                                  adapter.predict(q0, v))
+    data['config']['pose_bias'] = True  # a structure that uses them needs them
+    (tmp_path / 'posed.json').write_text(json.dumps(data))
+    with pytest.raises(ValueError, match='differ from the expected'):
+        ImpedanceAdapter.load(tmp_path / 'posed.json')
+
+
+def test_shrinkage_pulls_the_joints_together(simulated):
+    chunks = extract_chunks(simulated, stride=5)
+    spread = {}
+    for weight in (0.0, 1.0):
+        fit = ImpedanceFitConfig(max_iterations=30, prior_weight=0.0, shrink_weight=weight)
+        model = fit_impedance_chunks(chunks, DECOUPLED, fit)
+        spread[weight] = float(model.log_kq.detach().std())
+    assert spread[1.0] < 0.5 * spread[0.0]
+    for name in ('shrink_weight', 'pose_bias_weight'):
+        with pytest.raises(ValueError, match=name):
+            ImpedanceFitConfig(**{name: -1.0})
