@@ -17,7 +17,8 @@ from ctrl_world_ros.data.droid_annotation import load_droid_episodes
 from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
 from ctrl_world_ros.robot.adapters.crossval import cross_validate, refit_fitters, RefitBudget
 from ctrl_world_ros.robot.adapters.evaluation import evaluate_adapters
-from ctrl_world_ros.robot.adapters.impedance import fit_impedance, ImpedanceFitConfig
+from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, ImpedanceConfig,
+                                                     ImpedanceFitConfig)
 from ctrl_world_ros.robot.adapters.mlp import MLPConfig, MLPTrainConfig, train_mlp
 from ctrl_world_ros.robot.adapters.registry import (load_adapter, parse_spec,
                                                     shipped_adapter_names)
@@ -93,6 +94,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                      help='L-BFGS iterations per impedance or tracking fit (default: '
                           f'{ImpedanceFitConfig.max_iterations} and '
                           f'{TrackingFitConfig.max_iterations})')
+    fit.add_argument('--pose-bias', action='store_true',
+                     help='impedance: torque offsets affine in the joint positions (a '
+                          'linearised gravity-model error about the ready pose)')
+    fit.add_argument('--pose-bias-weight', type=float,
+                     default=ImpedanceFitConfig.pose_bias_weight,
+                     help='impedance: ridge weight of the pose-dependent torque gains')
+    fit.add_argument('--shrink-weight', type=float, default=ImpedanceFitConfig.shrink_weight,
+                     help='impedance: weight pulling each per-joint parameter toward its '
+                          'mean over the joints')
     fit.add_argument('--selection', choices=('episodes', 'tail'),
                      default=TrackingFitConfig.selection,
                      help='how tracking structures are compared: leave-one-episode-out '
@@ -177,7 +187,9 @@ def run_fit(args: argparse.Namespace) -> int:
     episodes = load_droid_episodes(args.episodes)
     if args.kind == 'impedance':
         iterations = args.max_iterations or ImpedanceFitConfig.max_iterations
-        adapter = fit_impedance(episodes, fit=ImpedanceFitConfig(max_iterations=iterations))
+        fit = ImpedanceFitConfig(max_iterations=iterations, shrink_weight=args.shrink_weight,
+                                 pose_bias_weight=args.pose_bias_weight)
+        adapter = fit_impedance(episodes, ImpedanceConfig(pose_bias=args.pose_bias), fit)
     elif args.kind == 'tracking':
         adapter = fit_tracking_with_holdout(episodes, _fit_config(args))[0]
     else:

@@ -129,6 +129,14 @@ def test_fit_tiny_budgets(droid_train_episodes, tmp_path):
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout)['train_joint_mae_rad'] > 0
     assert isinstance(ImpedanceAdapter.load(impedance), ImpedanceAdapter)
+    result = ctrl_world('adapter', 'fit', '--kind', 'impedance', '--episodes', *episodes,
+                        '--out', str(impedance), '--max-iterations', '2', '--pose-bias',
+                        '--pose-bias-weight', '0.5', '--shrink-weight', '0.25')
+    assert result.returncode == 0, result.stderr
+    posed = ImpedanceAdapter.load(impedance)
+    assert posed.config.pose_bias
+    assert posed.metadata['fit']['pose_bias_weight'] == 0.5
+    assert posed.metadata['fit']['shrink_weight'] == 0.25
 
 
 def test_missing_episode_file_fails_cleanly(tmp_path):

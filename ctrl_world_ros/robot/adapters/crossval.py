@@ -11,7 +11,7 @@ pooled error over all held-out chunks. Adapters that model the gripper
 ``command`` (the commanded position taken as the measured one).
 """
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields, replace
 from typing import (Callable, ClassVar, Dict, List, Mapping, MutableMapping, Optional,
                     Sequence, Tuple)
 
@@ -163,12 +163,22 @@ def _shipped_structure(name: str, default):
     return load_adapter(name).config
 
 
+def _shipped_impedance_fit() -> ImpedanceFitConfig:
+    """Return the fit settings the shipped impedance file records (defaults if absent)."""
+    if 'impedance' not in shipped_adapter_names():
+        return ImpedanceFitConfig()
+    recorded = load_adapter('impedance').metadata.get('fit', {})
+    known = {f.name for f in fields(ImpedanceFitConfig)}
+    return ImpedanceFitConfig(**{k: v for k, v in recorded.items() if k in known})
+
+
 def refit_fitters(names: Sequence[str], budget: RefitBudget = RefitBudget()
                   ) -> Dict[str, Fitter]:
     """Fitters that refit each named kind with the recipe of its shipped file.
 
     ``impedance`` and ``tracking`` refit the shipped structure (no structure
-    selection inside the fold); ``mlp`` trains a residual network on the fold's
+    selection inside the fold; ``impedance`` with the fit settings its file records,
+    regularisation weights included); ``mlp`` trains a residual network on the fold's
     tracking refit (shared through the fold cache).
 
     Raises:
@@ -181,8 +191,8 @@ def refit_fitters(names: Sequence[str], budget: RefitBudget = RefitBudget()
     fitters: Dict[str, Fitter] = {}
     if 'impedance' in names:
         impedance_structure = _shipped_structure('impedance', ImpedanceConfig())
-        impedance_fit = ImpedanceFitConfig(
-            max_iterations=budget.max_iterations or ImpedanceFitConfig.max_iterations)
+        impedance_fit = replace(_shipped_impedance_fit(), **(
+            {'max_iterations': budget.max_iterations} if budget.max_iterations else {}))
 
         def impedance(train: Sequence[RecordedEpisode], cache: MutableMapping[str, object]):
             return fit_impedance(train, impedance_structure, impedance_fit)

@@ -345,3 +345,14 @@ def test_shrinkage_pulls_the_joints_together(simulated):
     for name in ('shrink_weight', 'pose_bias_weight'):
         with pytest.raises(ValueError, match=name):
             ImpedanceFitConfig(**{name: -1.0})
+
+
+def test_refits_use_the_fit_settings_of_the_shipped_file(monkeypatch):
+    from ctrl_world_ros.robot.adapters import crossval
+    shipped = ImpedanceAdapter(ImpedanceModel(ImpedanceConfig()), {'fit': {
+        'shrink_weight': 0.3, 'pose_bias_weight': 0.02, 'removed_setting': 1}})
+    monkeypatch.setattr(crossval, 'shipped_adapter_names', lambda: ('impedance',))
+    monkeypatch.setattr(crossval, 'load_adapter', lambda spec: shipped)
+    recipe = crossval._shipped_impedance_fit()
+    assert recipe.shrink_weight == 0.3 and recipe.pose_bias_weight == 0.02
+    assert recipe.max_iterations == ImpedanceFitConfig.max_iterations
