@@ -58,6 +58,8 @@ class CompositePredictor:
         self._rig: Optional[RigCalibration] = None
         self._background: Optional[np.ndarray] = None
         self._valid: Optional[np.ndarray] = None
+        self._first: Optional[np.ndarray] = None
+        self._first_poses: Optional[np.ndarray] = None
         self._warned = False
         self._grasp_memory = cfg.grasp_memory if grasp_memory is None else bool(grasp_memory)
 
@@ -81,9 +83,11 @@ class CompositePredictor:
             self._warned = True
         self._background = np.zeros_like(images)
         self._valid = np.zeros(images.shape[:3], bool)
+        self._first = np.array(images, np.uint8)
+        self._first_poses = self._builder.renderer.link_poses(
+            np.asarray(joints, np.float64)[None])[0]
         if rig is not None:
-            poses = self._builder.renderer.link_poses(np.asarray(joints, np.float64)[None])
-            self._remember(images[None], self._builder.occupancy(poses[0], rig)[None])
+            self._remember(images[None], self._builder.occupancy(self._first_poses, rig)[None])
 
     def _remember(self, frames: np.ndarray, occupied: np.ndarray) -> None:
         """Update the background memory with frames [N, V, H, W, 3], arm at [N, V, H, W]."""
@@ -109,16 +113,24 @@ class CompositePredictor:
         """
         model = self._model
         link_poses = self._builder.renderer.link_poses(joints)
+        reference = self._first_poses if model.config.reference_frame else None
         geometry = self._builder.build(link_poses[0], link_poses[1:], float(grippers[0]),
-                                       np.asarray(grippers[1:], np.float64), self._rig)
+                                       np.asarray(grippers[1:], np.float64), self._rig,
+                                       reference=reference)
         valid = self._valid if self._rig is not None else np.zeros_like(self._valid)
         inputs = model.prepare(current[None], [geometry], self._background[None], valid[None],
-                               poses[:1], poses[None, 1:])
-        frames = model.sample(inputs, self._steps, generator, should_stop,
-                              hard=model.config.hard_mixture)
-        images = unstack_views(frames[0], model.config.num_views)
+                               poses[:1], poses[None, 1:], reference=self._first[None])
+        frames, generated = model.sample(inputs, self._steps, generator, should_stop,
+                                         hard=model.config.hard_mixture, return_generated=True)
+        views = model.config.num_views
+        images = unstack_views(frames[0], views)
         if self._rig is not None:
-            self._remember(images[:valid_frames], geometry.occupied_future[:valid_frames])
+            kept = geometry.occupied_future[:valid_frames]
+            if not model.config.remember_generated:
+                shape = (generated.shape[1], views, -1, generated.shape[-1])
+                made = (generated[0].reshape(shape) > 0.5).cpu().numpy()
+                kept = kept | made[:valid_frames]
+            self._remember(images[:valid_frames], kept)
             if self._grasp_memory:
                 self._follow_gripper(images[:valid_frames], geometry.carry_future,
                                      np.asarray(grippers, np.float64)[:valid_frames + 1])

@@ -16,7 +16,8 @@ ARM_CANDIDATE = 'arm'
 """The fifth candidate (``use_arm_warp``): the current arm moved link by link."""
 _LEGACY = types.MappingProxyType({
     'use_arm_warp': False, 'inpaint_memory': False, 'grasp_memory': False,
-    'hard_mixture': False})
+    'hard_mixture': False, 'reference_frame': False, 'generated_logit_offset': 0.0,
+    'remember_generated': True, 'fill_unseen_links': False})
 """Values of fields added later, for config.json files written before them."""
 
 
@@ -63,6 +64,21 @@ class CompositeConfig:
             from the release frame when it opens (what it lets go stays there).
         hard_mixture: at sampling each pixel takes its most likely candidate alone (no
             blend of two candidates' pixels); training always blends.
+        reference_frame: the ``arm`` candidate takes each arm pixel from the episode's
+            first (real) frame where that frame shows the link (the current frame
+            elsewhere), and a camera on the flange its ``static`` candidate from the first
+            frame where the table-plane homography lands in it: in imagination the
+            current frame is imagined and its errors would be copied on (sampling only:
+            training takes the current frame, which is real there).
+        generated_logit_offset: added to the generated candidate's logit at sampling
+            (training never); below 0 favours the candidates that show real pixels.
+        fill_unseen_links: with ``reference_frame``, the arm candidate's pixels that
+            neither frame shows (a link hidden or outside the view in both) take the
+            median colour of that link in the reference frame, where it shows it.
+        remember_generated: in imagination, the background memory takes the pixels of
+            a published frame that came mostly from the generated candidate too (False:
+            those keep what the memory held, so generated texture is not offered back
+            as remembered background in later chunks).
         pose_low: lower bound of the pose normalisation (xyz m, euler rad, gripper).
         pose_high: upper bound of the pose normalisation.
 
@@ -92,7 +108,11 @@ class CompositeConfig:
     use_arm_warp: bool = True
     inpaint_memory: bool = True
     grasp_memory: bool = True
-    hard_mixture: bool = False
+    hard_mixture: bool = True
+    reference_frame: bool = True
+    generated_logit_offset: float = -5.0
+    remember_generated: bool = True
+    fill_unseen_links: bool = False
     pose_low: Tuple[float, ...] = (0.2, -0.6, -0.05, -math.pi, -math.pi, -math.pi, 0.0)
     pose_high: Tuple[float, ...] = (0.9, 0.6, 0.8, math.pi, math.pi, math.pi, 1.0)
 
@@ -122,13 +142,19 @@ class CompositeConfig:
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 _fail(name, value, 'a finite number > 0')
+        offset = self.generated_logit_offset
+        if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not (
+                math.isfinite(offset) and -20.0 <= offset <= 20.0):
+            _fail('generated_logit_offset', offset, 'a number in [-20, 20]')
+        object.__setattr__(self, 'generated_logit_offset', float(offset))
         if self.sigma_min >= self.sigma_max:
             _fail('sigma_min', self.sigma_min, f'below sigma_max {self.sigma_max}')
         if isinstance(self.change_dilation, bool) or not isinstance(
                 self.change_dilation, int) or not 0 <= self.change_dilation <= 16:
             _fail('change_dilation', self.change_dilation, 'an int in [0, 16]')
         for name in ('use_memory', 'use_carried', 'use_masks', 'use_arm_warp',
-                     'inpaint_memory', 'grasp_memory', 'hard_mixture'):
+                     'inpaint_memory', 'grasp_memory', 'hard_mixture', 'reference_frame',
+                     'remember_generated', 'fill_unseen_links'):
             if not isinstance(getattr(self, name), bool):
                 _fail(name, getattr(self, name), 'a bool')
         if len(self.pose_low) != 7 or len(self.pose_high) != 7 or not all(
@@ -197,6 +223,10 @@ _REGISTRY: Mapping[str, Callable[[], CompositeConfig]] = types.MappingProxyType(
     'default_no_inpainting': _ablation('default_no_inpainting', inpaint_memory=False),
     'default_no_grasp_memory': _ablation('default_no_grasp_memory', grasp_memory=False),
     'default_soft_mixture': _ablation('default_soft_mixture', hard_mixture=False),
+    'default_no_reference_frame': _ablation('default_no_reference_frame',
+                                            reference_frame=False),
+    'default_no_generated_offset': _ablation('default_no_generated_offset',
+                                             generated_logit_offset=0.0),
 })
 
 

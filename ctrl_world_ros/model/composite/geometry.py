@@ -16,13 +16,18 @@ rig calibration of the episode), per view at the model's view size:
   ``arm_valid`` where that pixel showed the same link now;
 * ``homography``: for a camera on the flange, the table-plane homography from a future
   frame's pixels to the current frame's (the static world seen from the moved camera);
-  the identity for fixed cameras.
+  the identity for fixed cameras;
+* ``reference_*`` (with a reference frame, the episode's first, real one): the same arm
+  motion and wrist homography from the reference frame's link poses instead of the
+  current frame's, for every arm pixel of a future frame (not only the moving links):
+  in imagination the current frame is itself imagined, and a candidate taken from it
+  carries its errors into the next chunk; the first frame never degrades.
 
 Without a calibration every view may change everywhere, masks are zero, warps identity.
 Plain numpy + OpenCV.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Optional
 
 import cv2
@@ -51,6 +56,17 @@ class ChunkGeometry:
             pixel of a moving link comes from (elsewhere the pixel itself).
         arm_valid: [F, V, H, W] float32 0/1, where ``arm_source`` shows the same link now.
         calibrated: whether the geometry came from a calibration.
+        reference_source: [F, V, H, W, 2] float32, the reference-frame pixel each future
+            arm pixel comes from (None without a reference).
+        reference_valid: [F, V, H, W] float32 0/1, where ``reference_source`` shows the
+            same link in the reference frame.
+        reference_homography: [F, V, 3, 3] float32, future pixel -> reference pixel
+            (static world; identity for fixed cameras).
+        reference_static_valid: [F, V, H, W] float32 0/1, for a camera on the flange
+            where ``reference_homography`` lands inside the reference view (0 elsewhere).
+        future_link: [F, V, H, W] int16, the link shown at each pixel of a future frame
+            (the most distal one covering it; -1: no link, or a camera on the flange).
+        reference_link: [V, H, W] int16, the same for the reference frame.
 
     """
 
@@ -65,6 +81,12 @@ class ChunkGeometry:
     arm_source: np.ndarray
     arm_valid: np.ndarray
     calibrated: bool
+    reference_source: Optional[np.ndarray] = None
+    reference_valid: Optional[np.ndarray] = None
+    reference_homography: Optional[np.ndarray] = None
+    reference_static_valid: Optional[np.ndarray] = None
+    future_link: Optional[np.ndarray] = None
+    reference_link: Optional[np.ndarray] = None
 
 
 def plane_homography(target: CameraCalibration, current: CameraCalibration,
@@ -147,7 +169,8 @@ class GeometryBuilder:
         return out
 
     def build(self, current: np.ndarray, future: np.ndarray, gripper_current: float,
-              gripper_future: np.ndarray, rig: Optional[RigCalibration]) -> ChunkGeometry:
+              gripper_future: np.ndarray, rig: Optional[RigCalibration],
+              reference: Optional[np.ndarray] = None) -> ChunkGeometry:
         """Return the geometry of a chunk.
 
         Args:
@@ -156,6 +179,8 @@ class GeometryBuilder:
             gripper_current: gripper now, 0 open .. 1 closed.
             gripper_future: [F] gripper of the future frames.
             rig: the rig calibration at the model's view size, or None.
+            reference: [L, 4, 4] link poses of the reference frame, or None (no
+                ``reference_*`` fields).
 
         """
         frames = future.shape[0]
@@ -184,6 +209,7 @@ class GeometryBuilder:
         homography = np.broadcast_to(np.eye(3, dtype=np.float32), (frames, v, 3, 3)).copy()
         arm_source = np.broadcast_to(self._grid, (frames, v, h, w, 2)).copy()
         arm_valid = np.zeros((frames, v, h, w), np.float32)
+        future_bits = np.zeros((frames, v, h, w), np.uint16)
         for f in range(frames):
             moved = np.uint16(renderer.moved_bits(current, future[f], gripper_current,
                                                   float(gripper_future[f]), self._tolerance))
@@ -194,7 +220,7 @@ class GeometryBuilder:
                         change[f, view] = 1.0
                         homography[f, view] = plane_homography(cams[view], cams_now[view])
                     continue
-                bits = renderer.render(future[f], cams[view])
+                bits = future_bits[f, view] = renderer.render(future[f], cams[view])
                 arm_future[f, view] = (bits & ~carry) > 0
                 occupied_future[f, view] = self._dilate(bits > 0)
                 carry_future[f, view] = self._dilate((bits & carry) > 0) & ~(
@@ -208,23 +234,82 @@ class GeometryBuilder:
                                        arm_source[f, view], arm_valid[f, view])
                 shift[f, view] = (renderer.tcp_pixel(future[f][self._flange], cams[view])
                                   - renderer.tcp_pixel(current[self._flange], cams_now[view]))
-        return ChunkGeometry(arm_current, arm_future, occupied, occupied_future, carry_future,
-                             change, shift, homography, arm_source, arm_valid, True)
+        geometry = ChunkGeometry(arm_current, arm_future, occupied, occupied_future,
+                                 carry_future, change, shift, homography, arm_source,
+                                 arm_valid, True)
+        if reference is None:
+            return geometry
+        return self._with_reference(geometry, reference, future, future_bits, rig)
+
+    def _with_reference(self, geometry: ChunkGeometry, reference: np.ndarray,
+                        future: np.ndarray, future_bits: np.ndarray,
+                        rig: RigCalibration) -> ChunkGeometry:
+        """Return ``geometry`` with the ``reference_*`` fields.
+
+        ``reference`` [L, 4, 4] are the reference frame's link poses, ``future`` [F, L, 4, 4]
+        the future frames', ``future_bits`` [F, V, H, W] their rendered links.
+        """
+        renderer = self._renderer
+        frames = future.shape[0]
+        v, (h, w) = self._views, self._size
+        carry = np.uint16(renderer.carry_bit)
+        every_link = int(np.uint16(0xFFFF) & ~carry)
+        cams_ref = rig.at(reference[self._flange])
+        bits_ref = [renderer.render(reference, cams_ref[view]) if not rig.on_flange[view]
+                    else None for view in range(v)]
+        source = np.broadcast_to(self._grid, (frames, v, h, w, 2)).copy()
+        valid = np.zeros((frames, v, h, w), np.float32)
+        static_valid = np.zeros((frames, v, h, w), np.float32)
+        future_link = np.full((frames, v, h, w), -1, np.int16)
+        reference_link = np.full((v, h, w), -1, np.int16)
+        for view, bits in enumerate(bits_ref):
+            if bits is not None:
+                reference_link[view] = self._top_link(bits & ~carry)
+        homography = np.broadcast_to(np.eye(3, dtype=np.float32), (frames, v, 3, 3)).copy()
+        for f in range(frames):
+            cams = rig.at(future[f][self._flange])
+            for view in range(v):
+                if rig.on_flange[view]:
+                    matrix = plane_homography(cams[view], cams_ref[view])
+                    homography[f, view] = matrix
+                    static_valid[f, view] = self._lands_inside(matrix)
+                    continue
+                future_link[f, view] = self._top_link(future_bits[f, view] & ~carry)
+                self._link_sources(future_bits[f, view] & ~carry, every_link,
+                                   bits_ref[view] & ~carry, reference, future[f], cams_ref[view],
+                                   cams[view], source[f, view], valid[f, view], on_top=True)
+        return replace(geometry, reference_source=source, reference_valid=valid,
+                       reference_homography=homography, reference_static_valid=static_valid,
+                       future_link=future_link, reference_link=reference_link)
+
+    def _lands_inside(self, matrix: np.ndarray) -> np.ndarray:
+        """Return [H, W] float32: 1 where homography ``matrix`` maps a pixel into the view."""
+        h, w = self._size
+        points = np.concatenate([self._grid.reshape(-1, 2),
+                                 np.ones((h * w, 1), np.float32)], axis=1) @ matrix.T
+        depth = points[:, 2] * np.sign(points[(h // 2) * w + w // 2, 2])  # the centre's side
+        with np.errstate(divide='ignore', invalid='ignore'):
+            u, v = points[:, 0] / points[:, 2], points[:, 1] / points[:, 2]
+        inside = (depth > 1e-9) & (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (
+            v <= h - 0.5)  # the pixel squares' extent
+        return inside.reshape(h, w).astype(np.float32)
 
     def _link_sources(self, bits: np.ndarray, moved: int, bits_now: np.ndarray,
                       current: np.ndarray, future: np.ndarray, camera_now: CameraCalibration,
-                      camera: CameraCalibration, source: np.ndarray, valid: np.ndarray) -> None:
+                      camera: CameraCalibration, source: np.ndarray, valid: np.ndarray,
+                      on_top: bool = False) -> None:
         """Fill ``source`` [H, W, 2] and ``valid`` [H, W] for the moving links of one view.
 
         Each arm pixel belongs to the most distal link covering it (the hand in front of
         the forearm); a moving link's pixels take their source from its affine image
-        motion, valid where the current frame shows that link there.
+        motion, valid where the current frame shows that link there (``on_top``: as the
+        most distal link there, so not behind another one).
         """
         covered = bits > 0
         if not covered.any():
             return
-        top = np.full(bits.shape, -1, np.int16)
-        top[covered] = np.floor(np.log2(bits[covered].astype(np.float64))).astype(np.int16)
+        top = self._top_link(bits)
+        top_now = self._top_link(bits_now) if on_top else None
         height, width = bits.shape
         for index in np.unique(top[covered]):
             if not (moved >> int(index)) & 1:
@@ -237,5 +322,16 @@ class GeometryBuilder:
             cols, rows = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
             inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
             same = np.zeros(len(uv), bool)
-            same[inside] = (bits_now[rows[inside], cols[inside]] >> int(index)) & 1 > 0
+            if on_top:
+                same[inside] = top_now[rows[inside], cols[inside]] == index
+            else:
+                same[inside] = (bits_now[rows[inside], cols[inside]] >> int(index)) & 1 > 0
             valid[pixels] = same
+
+    @staticmethod
+    def _top_link(bits: np.ndarray) -> np.ndarray:
+        """Return [H, W] int16: the most distal link's index at each pixel of ``bits``, or -1."""
+        top = np.full(bits.shape, -1, np.int16)
+        covered = bits > 0
+        top[covered] = np.floor(np.log2(bits[covered].astype(np.float64))).astype(np.int16)
+        return top

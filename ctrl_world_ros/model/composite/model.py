@@ -162,6 +162,33 @@ def _inpaint(images: np.ndarray, seen: np.ndarray) -> np.ndarray:
     return out
 
 
+def _fill_unseen_links(first: np.ndarray, geo: ChunkGeometry, arms: np.ndarray,
+                       valid: np.ndarray) -> np.ndarray:
+    """Paint the arm pixels no frame shows with their link's colour; return the new valid.
+
+    ``first`` [V, H, W, 3] is the reference frame, ``arms`` [F, V, H, W, 3] the arm
+    candidate (changed in place), ``valid`` [F, V, H, W] where it is offered. A link's
+    colour is its median over the reference pixels that show it (8 at least).
+    """
+    valid = valid.copy()
+    for view in range(first.shape[0]):
+        shown = geo.reference_link[view]
+        colours = {}
+        for f in range(arms.shape[0]):
+            missing = (geo.future_link[f, view] >= 0) & (valid[f, view] < 0.5)
+            for index in np.unique(geo.future_link[f, view][missing]):
+                if index not in colours:
+                    pixels = first[view][shown == index]
+                    colours[index] = (np.median(pixels, axis=0).astype(np.uint8)
+                                      if len(pixels) >= 8 else None)
+                if colours[index] is None:
+                    continue
+                region = missing & (geo.future_link[f, view] == index)
+                arms[f, view][region] = colours[index]
+                valid[f, view][region] = 1.0
+    return valid
+
+
 def _translation(shift: np.ndarray) -> np.ndarray:
     """Return H [V, 3, 3] that samples each view at pixel - shift (content moves by shift)."""
     matrix = np.broadcast_to(np.eye(3), (shift.shape[0], 3, 3)).copy()
@@ -219,7 +246,8 @@ class CompositeWorldModel(nn.Module):
 
     def prepare(self, current: np.ndarray, geometry: Sequence[ChunkGeometry],
                 memory: np.ndarray, memory_valid: np.ndarray, current_pose: np.ndarray,
-                future_poses: np.ndarray) -> ChunkInputs:
+                future_poses: np.ndarray,
+                reference: Optional[np.ndarray] = None) -> ChunkInputs:
         """Return the inputs of B chunks.
 
         Args:
@@ -229,6 +257,8 @@ class CompositeWorldModel(nn.Module):
             memory_valid: [B, V, H, W] bool where the memory holds a pixel.
             current_pose: [B, 7] current flange pose + gripper.
             future_poses: [B, F, 7] future poses.
+            reference: [B, V, H, W, 3] uint8 the episodes' first frames (used with
+                ``config.reference_frame`` where a geometry has ``reference_*`` fields).
 
         """
         cfg = self.config
@@ -240,6 +270,7 @@ class CompositeWorldModel(nn.Module):
         if len(geometry) != current.shape[0]:
             raise ValueError(f'{len(geometry)} geometries for {current.shape[0]} chunks')
         statics, carrieds, arms, valid = [], [], [], np.asarray(memory_valid, bool).copy()
+        arm_valids = []
         memory = np.asarray(memory).copy()
         offered = valid.copy()
         for b, geo in enumerate(geometry):
@@ -255,14 +286,24 @@ class CompositeWorldModel(nn.Module):
                 valid[b] = False
                 offered[b] = False
                 arms.append(statics[-1])
+                arm_valids.append(np.zeros_like(geo.arm_valid))
                 continue
+            first = (reference[b] if cfg.reference_frame and reference is not None
+                     and geo.reference_source is not None else None)
             statics.append(np.stack([_warp(current[b], geo.homography[f])
                                      for f in range(frames)]))
             carrieds.append(np.stack([_warp(current[b], _translation(geo.shift[f]))
                                       for f in range(frames)]))
+            arm_valids.append(geo.arm_valid)
             if cfg.use_arm_warp:
                 arms.append(np.stack([_remap(current[b], geo.arm_source[f], geo.arm_valid[f])
                                       for f in range(frames)]))
+            if first is not None:
+                self._from_reference(first, geo, statics[-1], arms[-1] if cfg.use_arm_warp
+                                     else None)
+                arm_valids[-1] = np.maximum(geo.arm_valid, geo.reference_valid)
+                if cfg.use_arm_warp and cfg.fill_unseen_links:
+                    arm_valids[-1] = _fill_unseen_links(first, geo, arms[-1], arm_valids[-1])
             if cfg.inpaint_memory:
                 memory[b] = np.where(valid[b][..., None], memory[b], current[b])
                 memory[b] = _inpaint(memory[b], valid[b])
@@ -292,7 +333,26 @@ class CompositeWorldModel(nn.Module):
             features=tensor(self.pose_features(current_pose, future_poses)),
             memory_offered=tensor(_stack_masks(offered)),
             arm=tensor(_stack_views(np.stack(arms))) if cfg.use_arm_warp else None,
-            arm_valid=tensor(_stack_masks(masks('arm_valid'))) if cfg.use_arm_warp else None)
+            arm_valid=tensor(_stack_masks(np.stack(arm_valids))) if cfg.use_arm_warp else None)
+
+    @staticmethod
+    def _from_reference(first: np.ndarray, geo: ChunkGeometry, statics: np.ndarray,
+                        arms: Optional[np.ndarray]) -> None:
+        """Overwrite candidates [F, V, H, W, 3] in place with the reference frame's pixels.
+
+        ``first`` [V, H, W, 3] is the reference frame: the arm candidate takes it where
+        ``reference_valid``, a flange camera's static candidate where
+        ``reference_static_valid``.
+        """
+        for f in range(statics.shape[0]):
+            seen = geo.reference_static_valid[f] > 0.5
+            if seen.any():
+                warped = _warp(first, geo.reference_homography[f])
+                np.copyto(statics[f], warped, where=seen[..., None])
+            if arms is not None:
+                np.copyto(arms[f], _remap(first, geo.reference_source[f],
+                                          geo.reference_valid[f]),
+                          where=geo.reference_valid[f][..., None] > 0.5)
 
     # ------------------------------------------------------------------ denoiser
 
@@ -327,7 +387,8 @@ class CompositeWorldModel(nn.Module):
         return self.network.condition(torch.cat(parts, dim=1))
 
     def denoise(self, noisy: torch.Tensor, sigma: torch.Tensor, inputs: ChunkInputs,
-                return_weights: bool = False, conditioned=None, hard: bool = False):
+                return_weights: bool = False, conditioned=None, hard: bool = False,
+                generated_offset: float = 0.0):
         """Return the denoised future frames x0 [B, F, 3, VH, W] of ``noisy`` at ``sigma``.
 
         Args:
@@ -339,6 +400,9 @@ class CompositeWorldModel(nn.Module):
             conditioned: :meth:`condition` of ``inputs`` when already computed.
             hard: each pixel takes its most likely candidate alone (no blend of two
                 candidates' pixels; for sampling).
+            generated_offset: added to the generated candidate's logit (for sampling:
+                below 0 a pixel takes a shown candidate unless the network prefers
+                generating it by more than the offset).
 
         """
         cfg = self.config
@@ -360,7 +424,8 @@ class CompositeWorldModel(nn.Module):
         memory_logit = (torch.where(offered > 0.5, logits[:, 2:3], blocked) if cfg.use_memory
                         else blocked)
         static = self._per_frame(inputs.static)
-        columns = [logits[:, :1], carried_logit, memory_logit, logits[:, 3:4]]
+        columns = [logits[:, :1], carried_logit, memory_logit,
+                   logits[:, 3:4] + generated_offset]
         sources = [static, self._per_frame(inputs.carried), self._repeat(inputs.memory, f),
                    generated]
         if cfg.use_arm_warp:
@@ -423,19 +488,24 @@ class CompositeWorldModel(nn.Module):
 
     @torch.no_grad()
     def sample(self, inputs: ChunkInputs, steps: int, generator: torch.Generator,
-               should_stop: StopCheck = None, hard: bool = False) -> torch.Tensor:
+               should_stop: StopCheck = None, hard: bool = False,
+               return_generated: bool = False):
         """Sample the future frames [B, F, 3, VH, W] in [-1, 1] with Euler steps.
 
         The initial noise is drawn once per chunk on ``generator`` and shared by its frames;
         ``should_stop`` is polled before every step (:class:`PredictionCancelled`); with
-        ``hard`` the last step gives each pixel its most likely candidate alone.
+        ``hard`` the last step gives each pixel its most likely candidate alone. With
+        ``return_generated`` also the generated candidate's weight [B, F, 1, VH, W] at the
+        last step (0 outside the change gate).
         """
         cfg = self.config
         shape = (inputs.batch, 1, 3, cfg.stacked_height, cfg.view_width)
         noise = torch.randn(shape, generator=generator, device=generator.device)
+        generated_index = self.config.candidates.index('generated')
         if not bool((inputs.change > 0.5).any()):
             check_stop(should_stop)
-            return inputs.static.clone()  # nothing may change: the network is not needed
+            held = inputs.static.clone()  # nothing may change: the network is not needed
+            return (held, torch.zeros_like(inputs.change)) if return_generated else held
         sigmas = self.sigmas(steps)
         x = (noise.to(self.device) * sigmas[0]).expand(
             inputs.batch, inputs.frames, *shape[2:]).contiguous()
@@ -444,8 +514,13 @@ class CompositeWorldModel(nn.Module):
         for i in range(steps):
             check_stop(should_stop)
             sigma = torch.full((inputs.batch,), float(sigmas[i]), device=self.device)
-            x0 = self.denoise(x, sigma, inputs, conditioned=conditioned,
-                              hard=hard and i == steps - 1)
+            x0, weights = self.denoise(x, sigma, inputs, return_weights=True,
+                                       conditioned=conditioned, hard=hard and i == steps - 1,
+                                       generated_offset=cfg.generated_logit_offset)
             if float(sigmas[i + 1]) > 0.0:
                 x = x0 + (sigmas[i + 1] / sigmas[i]) * (x - x0)
-        return torch.where(inputs.change > 0.5, x0.clamp(-1.0, 1.0), inputs.static)
+        frames = torch.where(inputs.change > 0.5, x0.clamp(-1.0, 1.0), inputs.static)
+        if not return_generated:
+            return frames
+        generated = weights[:, :, generated_index:generated_index + 1] * (inputs.change > 0.5)
+        return frames, generated
