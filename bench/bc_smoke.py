@@ -41,7 +41,8 @@ from ctrl_world_ros.policies.base import check_action_chunk, PolicyObservation
 from ctrl_world_ros.policies.bc import BCConfig, BCNetwork, BCPolicy, load_bc, save_bc
 from ctrl_world_ros.robot.actions import ARM_DOF, normalize_joint_velocity
 from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
-from ctrl_world_ros.training.bc import BCTrainConfig, DemoFilter, load_demonstrations, train_bc
+from ctrl_world_ros.training.bc import BCTrainConfig, train_bc
+from ctrl_world_ros.training.demonstrations import DemoFilter, load_demonstrations
 
 
 def _observation(observation, calibration) -> PolicyObservation:

@@ -35,12 +35,12 @@ from ctrl_world_ros.model.loading import LoadedModel
 from ctrl_world_ros.policies.base import (
     CameraCalibration, check_action_chunk, Policy, PolicyObservation)
 from ctrl_world_ros.policies.registry import make_policy
-from ctrl_world_ros.robot.actions import ARM_DOF, normalize_joint_velocity
+from ctrl_world_ros.robot.actions import ARM_DOF, normalize_joint_velocity, step_time_ns
 from ctrl_world_ros.robot.camera import RigCalibration, VIEWS
 from ctrl_world_ros.robot.description import gripper_to_finger
 from ctrl_world_ros.rollout.engine import ImaginationEngine
 from ctrl_world_ros.rollout.initial_observation import InitialObservation
-from ctrl_world_ros.rollout.replay import ImaginedStepWriter, step_time_ns
+from ctrl_world_ros.rollout.replay import ImaginedStepWriter
 from ctrl_world_ros.rollout.session import build_engine, load_world_model
 from ctrl_world_ros.rollout.settings import ImaginationSettings
 from ctrl_world_ros.sim.tasks import TASKS
@@ -258,6 +258,16 @@ class Prelude:
     steps: int
 
 
+def _close_episode(policy: Policy, prelude: Optional[Prelude],
+                   writer: Optional[EpisodeWriter]) -> None:
+    """Close an episode's policies and, unless it was finished, its recording."""
+    policy.close()
+    if prelude is not None:
+        prelude.policy.close()
+    if writer is not None and not writer.closed:
+        writer.close()
+
+
 def run_sim_episode(env: 'DroidSimEnv', trial: Trial, config: PolicyEvalConfig,
                     path: Optional[Path], instruction: Optional[str] = None,
                     prelude: Optional[Prelude] = None,
@@ -323,11 +333,7 @@ def run_sim_episode(env: 'DroidSimEnv', trial: Trial, config: PolicyEvalConfig,
                  'moved_distractors': list(evaluation.moved_distractors)}
         _finish_episode(writer, path, evaluation.success, 'simulator')
     finally:
-        policy.close()
-        if prelude is not None:
-            prelude.policy.close()
-        if writer is not None and not writer.closed:
-            writer.close()
+        _close_episode(policy, prelude, writer)
     final = {view: np.array(image) for view, image in observation.images.items()}
     result = EpisodeResult(first, final, steps - policy_start, time.perf_counter() - started,
                            path, {'instruction': task_instruction, 'calibration': calibration,
@@ -411,11 +417,7 @@ def run_imagined_episode(engine: ImaginationEngine, loaded: LoadedModel,
         verdict = judge(first, images, calibration, start.instruction)
         _finish_episode(writer, path, verdict.success, 'image_judge')
     finally:
-        policy.close()
-        if prelude is not None:
-            prelude.policy.close()
-        if writer is not None and not writer.closed:
-            writer.close()
+        _close_episode(policy, prelude, writer)
     final = {view: np.array(image) for view, image in images.items()}
     return EpisodeResult(first, final, steps - policy_start, time.perf_counter() - started,
                          path, {'policy_start_step': policy_start}), verdict

@@ -37,7 +37,7 @@ from ctrl_world_ros.bag.qos import QosProfile
 from ctrl_world_ros.bag.topics import (
     CAMERA_INFO_TYPE, CLOCK_TYPE, IMAGE_TYPE, JOINT_STATE_TYPE, POSE_STAMPED_TYPE,
     resolve_topics, TOPIC_PRESETS, TopicNames)
-from ctrl_world_ros.robot.actions import CONTROL_HZ
+from ctrl_world_ros.robot.actions import CONTROL_HZ, step_time_ns
 from ctrl_world_ros.robot.camera import pinhole_intrinsics, VIEWS
 from ctrl_world_ros.robot.description import gripper_to_finger, RobotDescription
 from ctrl_world_ros.rollout.command_buffer import (
@@ -48,7 +48,6 @@ from ctrl_world_ros.rollout.session import (
     build_engine, load_world_model, observation_from_episode)
 from ctrl_world_ros.rollout.settings import check_choice, ImaginationSettings
 
-NS_PER_S = 1_000_000_000
 TWIN_SUFFIX = '.imagined.mcap'
 TOPIC_PRESET_CHOICES = ('auto', *TOPIC_PRESETS)
 OUTPUT_QUEUE_MIN_DEPTH = 30
@@ -299,11 +298,6 @@ def stand_in_camera_info(height: int, width: int) -> Dict[str, Any]:
     return {'height': height, 'width': width, 'distortion_model': 'plumb_bob',
             'd': [0.0] * 5, 'k': k.reshape(-1).tolist(), 'r': np.eye(3).reshape(-1).tolist(),
             'p': projection.reshape(-1).tolist()}
-
-
-def step_time_ns(start_ns: int, step: int) -> int:
-    """Return the stamp of control step ``step`` (the node's sim-time rule)."""
-    return int(start_ns) + int(round(step * NS_PER_S / CONTROL_HZ))
 
 
 class ImaginedStepWriter:

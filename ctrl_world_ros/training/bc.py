@@ -22,8 +22,6 @@ from tqdm import tqdm
 from ctrl_world_ros.policies.bc import BCConfig, BCNetwork, BCPolicy, images_to_tensor
 from ctrl_world_ros.robot.description import ARM_DOF
 from ctrl_world_ros.training.demonstrations import BCDataset, DemoFilter, PathLike
-# bench/bc_smoke.py still imports load_demonstrations from here (bench is edited elsewhere).
-from ctrl_world_ros.training.demonstrations import load_demonstrations  # noqa: F401
 
 LOSSES = ('l1', 'mse')
 
