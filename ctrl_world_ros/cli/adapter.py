@@ -3,8 +3,9 @@
 ``ctrl-world adapter eval --episodes FILE... [--adapter NAME[:PATH]]...`` prints one
 JSON object with the FK check and each adapter's chunk errors; with
 ``--cross-validate`` it runs leave-one-episode-out cross-validation instead (the
-fitted kinds named without a file are refit on each fold's other episodes; ``--out
-DIR`` also writes one JSON file per fold and the summary). ``ctrl-world adapter fit
+fitted kinds named without a file are refit on each fold's other episodes; ``--refit
+NAME=PATH`` also refits the recipe of an impedance file; ``--out DIR`` also writes one
+JSON file per fold and the summary). ``ctrl-world adapter fit
 --kind {impedance,tracking,mlp} --episodes FILE... --out PATH`` fits one and saves it.
 """
 
@@ -15,10 +16,11 @@ from typing import Dict, Tuple
 
 from ctrl_world_ros.data.droid_annotation import load_droid_episodes
 from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
-from ctrl_world_ros.robot.adapters.crossval import cross_validate, refit_fitters, RefitBudget
+from ctrl_world_ros.robot.adapters.crossval import (cross_validate, recipe_fitter,
+                                                    refit_fitters, RefitBudget)
 from ctrl_world_ros.robot.adapters.evaluation import evaluate_adapters
-from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, ImpedanceConfig,
-                                                     ImpedanceFitConfig)
+from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, ImpedanceAdapter,
+                                                     ImpedanceConfig, ImpedanceFitConfig)
 from ctrl_world_ros.robot.adapters.mlp import MLPConfig, MLPTrainConfig, train_mlp
 from ctrl_world_ros.robot.adapters.registry import (load_adapter, parse_spec,
                                                     shipped_adapter_names)
@@ -49,6 +51,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                                '(named without a file) on the other episodes of each fold, '
                                'score every adapter on the held-out one; prints folds, the '
                                'mean over folds and the pooled error')
+    evaluate.add_argument('--refit', action='append', default=[], metavar='NAME=PATH',
+                          help='with --cross-validate: also refit, as NAME on each fold, the '
+                               'structure and fit settings recorded in the impedance file '
+                               'PATH (e.g. one written by adapter fit --kind impedance '
+                               '--pose-bias); repeat for several')
     evaluate.add_argument('--out', default=None, metavar='DIR',
                           help='with --cross-validate: also write fold_KK.json per fold and '
                                'summary.json to DIR')
@@ -131,6 +138,8 @@ def run_eval(args: argparse.Namespace) -> int:
     if not args.cross_validate:
         if args.out is not None:
             raise ValueError('--out needs --cross-validate (eval prints its report)')
+        if args.refit:
+            raise ValueError('--refit needs --cross-validate')
         adapters = _named_adapters(specs)
         episodes = load_droid_episodes(args.episodes)
         print(json.dumps(evaluate_adapters(episodes, adapters)))
@@ -157,12 +166,31 @@ def _run_cross_validation(args: argparse.Namespace, specs) -> int:
             path = out / f'fold_{fold["fold"]:02d}.json'
             path.write_text(json.dumps(fold, indent=1) + '\n', encoding='utf-8')
 
-    report = cross_validate(episodes, fixed, refit_fitters(refit, budget), on_fold=write_fold)
+    fitters = refit_fitters(refit, budget)
+    for name, recipe in _recipes(args.refit).items():
+        if name in fitters or name in fixed:
+            raise ValueError(f'--refit name {name!r} is already an adapter of this run')
+        fitters[name] = recipe_fitter(recipe, budget)
+    report = cross_validate(episodes, fixed, fitters, on_fold=write_fold)
     if out is not None:
         (out / 'summary.json').write_text(json.dumps(report, indent=1) + '\n',
                                           encoding='utf-8')
     print(json.dumps(report))
     return 0
+
+
+def _recipes(specs) -> Dict[str, ImpedanceAdapter]:
+    """Parse ``--refit NAME=PATH`` specs into impedance recipes by name."""
+    recipes: Dict[str, ImpedanceAdapter] = {}
+    for spec in specs:
+        name, sep, path = spec.partition('=')
+        name = name.strip()
+        if not sep or not name or not path:
+            raise ValueError(f'--refit expects NAME=PATH, got {spec!r}')
+        if name in recipes:
+            raise ValueError(f'--refit name {name!r} given twice')
+        recipes[name] = ImpedanceAdapter.load(path)
+    return recipes
 
 
 def _fit_config(args: argparse.Namespace) -> TrackingFitConfig:

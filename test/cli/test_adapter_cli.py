@@ -92,6 +92,28 @@ def test_cross_validation_writes_one_json_per_fold(tmp_path):
     assert report['best'] in report['mean'] and report['best'] != 'naive'
 
 
+def test_cross_validation_refits_the_recipe_of_a_file(tmp_path):
+    episodes = [str(_write_annotation(tmp_path / f'{k}.json', k)) for k in range(2)]
+    recipe = tmp_path / 'posed.json'
+    result = ctrl_world('adapter', 'fit', '--kind', 'impedance', '--episodes', *episodes,
+                        '--out', str(recipe), '--max-iterations', '2', '--pose-bias',
+                        '--pose-bias-weight', '0.01')
+    assert result.returncode == 0, result.stderr
+    result = ctrl_world('adapter', 'eval', '--cross-validate', '--episodes', *episodes,
+                        '--adapter', 'naive', '--refit', f'posed={recipe}',
+                        '--max-iterations', '2')
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert set(report['mean']) == {'naive', 'posed'}
+    assert all(fold['adapters']['posed']['refit'] for fold in report['folds'])
+    for bad, message in ((f'naive={recipe}', 'already an adapter'), ('posed', 'NAME=PATH'),
+                         (f'posed={episodes[0]}', 'not an impedance-adapter file')):
+        result = ctrl_world('adapter', 'eval', '--cross-validate', '--episodes', *episodes,
+                            '--adapter', 'naive', '--refit', bad, '--max-iterations', '2')
+        assert result.returncode != 0 and message in result.stderr, (bad, result.stderr)
+        assert 'Traceback' not in result.stderr
+
+
 def test_cross_validation_needs_distinct_names_and_out_needs_it(tmp_path):
     episodes = [str(_write_annotation(tmp_path / f'{k}.json', k)) for k in range(2)]
     result = ctrl_world('adapter', 'eval', '--cross-validate', '--episodes', *episodes,

@@ -21,7 +21,8 @@ from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter, RecordedEpi
 from ctrl_world_ros.robot.adapters.chunks import extract_chunks
 from ctrl_world_ros.robot.adapters.evaluation import score_adapter
 from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, gripper_chunks,
-                                                     ImpedanceConfig, ImpedanceFitConfig)
+                                                     ImpedanceAdapter, ImpedanceConfig,
+                                                     ImpedanceFitConfig)
 from ctrl_world_ros.robot.adapters.mlp import MLPConfig, MLPTrainConfig, train_mlp
 from ctrl_world_ros.robot.adapters.registry import load_adapter, shipped_adapter_names
 from ctrl_world_ros.robot.adapters.tracking import (fit_tracking_structure, TrackingConfig,
@@ -163,13 +164,39 @@ def _shipped_structure(name: str, default):
     return load_adapter(name).config
 
 
+def recorded_fit_config(adapter: ImpedanceAdapter) -> ImpedanceFitConfig:
+    """Return the fit settings an impedance adapter's metadata records (defaults if absent).
+
+    Settings this version does not know are ignored.
+    """
+    recorded = adapter.metadata.get('fit', {})
+    known = {f.name for f in fields(ImpedanceFitConfig)}
+    return ImpedanceFitConfig(**{k: v for k, v in recorded.items() if k in known})
+
+
 def _shipped_impedance_fit() -> ImpedanceFitConfig:
     """Return the fit settings the shipped impedance file records (defaults if absent)."""
     if 'impedance' not in shipped_adapter_names():
         return ImpedanceFitConfig()
-    recorded = load_adapter('impedance').metadata.get('fit', {})
-    known = {f.name for f in fields(ImpedanceFitConfig)}
-    return ImpedanceFitConfig(**{k: v for k, v in recorded.items() if k in known})
+    return recorded_fit_config(load_adapter('impedance'))
+
+
+def recipe_fitter(recipe: ImpedanceAdapter, budget: RefitBudget = RefitBudget()) -> Fitter:
+    """A fitter that refits the structure and fit settings of an impedance file.
+
+    Cross-validates a recipe other than the shipped one (``adapter eval
+    --cross-validate --refit NAME=PATH``): each fold fits ``recipe.config`` with
+    :func:`recorded_fit_config` on its training episodes; the file's parameters are
+    not used.
+    """
+    structure = recipe.config
+    fit = replace(recorded_fit_config(recipe), **(
+        {'max_iterations': budget.max_iterations} if budget.max_iterations else {}))
+
+    def impedance(train: Sequence[RecordedEpisode], cache: MutableMapping[str, object]):
+        return fit_impedance(train, structure, fit)
+
+    return impedance
 
 
 def refit_fitters(names: Sequence[str], budget: RefitBudget = RefitBudget()

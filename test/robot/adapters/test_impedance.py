@@ -356,3 +356,15 @@ def test_refits_use_the_fit_settings_of_the_shipped_file(monkeypatch):
     recipe = crossval._shipped_impedance_fit()
     assert recipe.shrink_weight == 0.3 and recipe.pose_bias_weight == 0.02
     assert recipe.max_iterations == ImpedanceFitConfig.max_iterations
+
+
+def test_a_recipe_fitter_refits_the_structure_and_settings_of_its_file(simulated):
+    from ctrl_world_ros.robot.adapters.crossval import recipe_fitter
+    recipe = ImpedanceAdapter(ImpedanceModel(ImpedanceConfig(
+        hybrid=False, payload=False, pose_bias=True)), {'fit': {'pose_bias_weight': 0.05,
+                                                                'prior_weight': 0.0}})
+    fitted = recipe_fitter(recipe, RefitBudget(max_iterations=2))(simulated[:2], {})
+    assert fitted.config == recipe.config
+    assert fitted.metadata['fit']['pose_bias_weight'] == 0.05
+    assert fitted.metadata['fit']['max_iterations'] == 2
+    assert fitted.metadata['fit_episodes'] == ['0', '1']
