@@ -14,6 +14,7 @@ simulator.
 """
 
 import argparse
+from contextlib import closing
 import json
 from pathlib import Path
 import sys
@@ -86,11 +87,8 @@ def run_loop(args: argparse.Namespace) -> int:
         print('no judge: label the rollouts with `ctrl-world evaluate label '
               f'{Path(args.out) / "episodes"}`, then run `ctrl-world improve export`',
               file=sys.stderr)
-    loop = ImprovementLoop(config, args.out, judge)
-    try:
+    with closing(ImprovementLoop(config, args.out, judge)) as loop:
         ran, failed = loop.run(progress=not args.quiet)
-    finally:
-        loop.close()
     print(f'{ran} rollouts run, {failed} failed (see {Path(args.out) / "errors.jsonl"})'
           if failed else f'{ran} rollouts run', file=sys.stderr)
     return run_export(args)

@@ -9,6 +9,7 @@ metadata; the next ``policies`` report uses those labels instead of the image ju
 """
 
 import argparse
+from contextlib import closing
 import json
 from pathlib import Path
 import shlex
@@ -89,11 +90,8 @@ def run_policies(args: argparse.Namespace) -> int:
             first_seed=args.first_seed, max_steps=args.max_steps, image_height=args.height,
             image_width=args.width, model=args.model, sampler_preset=args.sampler,
             device=args.device, imagine=not args.no_imagine, record=not args.no_record)
-        evaluation = PolicyEvaluation(config, out, judge_function())
-        try:
+        with closing(PolicyEvaluation(config, out, judge_function())) as evaluation:
             ran, failed = evaluation.run(progress=not args.quiet)
-        finally:
-            evaluation.close()
         print(f'{ran} trials run, {failed} failed (see {out / "errors.jsonl"})'
               if failed else f'{ran} trials run', file=sys.stderr)
     records = read_results(out)

@@ -17,7 +17,6 @@ interrupted run resumes after its last whole trial). A trial that raises is logg
 """
 
 from dataclasses import asdict, dataclass, field
-import json
 from pathlib import Path
 import sys
 import time
@@ -30,7 +29,7 @@ from ctrl_world_ros.bag import message_dicts as msg
 from ctrl_world_ros.bag import topics as T
 from ctrl_world_ros.bag.episode_metadata import EpisodeMetadata
 from ctrl_world_ros.bag.episode_writer import EpisodeWriter
-from ctrl_world_ros.evaluation.records import read_records, run_batch
+from ctrl_world_ros.evaluation.records import read_records, run_batch, write_settings
 from ctrl_world_ros.model.loading import LoadedModel
 from ctrl_world_ros.policies.base import (
     CameraCalibration, check_action_chunk, Policy, PolicyObservation)
@@ -38,6 +37,7 @@ from ctrl_world_ros.policies.registry import make_policy
 from ctrl_world_ros.robot.actions import ARM_DOF, normalize_joint_velocity, step_time_ns
 from ctrl_world_ros.robot.camera import RigCalibration, VIEWS
 from ctrl_world_ros.robot.description import gripper_to_finger
+from ctrl_world_ros.robot.validation import check_int
 from ctrl_world_ros.rollout.engine import ImaginationEngine
 from ctrl_world_ros.rollout.initial_observation import InitialObservation
 from ctrl_world_ros.rollout.replay import ImaginedStepWriter
@@ -103,12 +103,8 @@ class PolicyEvalConfig:
         if not self.tasks or unknown:
             raise ValueError(f'unknown task(s) {unknown} (known: {sorted(TASKS)})')
         for name in ('seeds', 'max_steps', 'image_height', 'image_width'):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f'{name} must be an integer >= 1, got {value!r}')
-        if isinstance(self.first_seed, bool) or not isinstance(self.first_seed, int) \
-                or self.first_seed < 0:
-            raise ValueError(f'first_seed must be an integer >= 0, got {self.first_seed!r}')
+            check_int(name, getattr(self, name), 1, 'an integer')
+        check_int('first_seed', self.first_seed, 0, 'an integer')
 
     def imagination(self) -> ImaginationSettings:
         """Return the world-model settings of the imagined episodes (the node's defaults else)."""
@@ -447,24 +443,14 @@ def read_results(out: PathLike) -> List[dict]:
 
 def _check_config_file(out: Path, config: PolicyEvalConfig) -> None:
     """Write the run's settings, or check a resumed run was started with the same ones."""
-    path = out / CONFIG_FILE
-    wanted = config.to_dict()
-    if path.is_file():
-        stored = json.loads(path.read_text(encoding='utf-8'))
-        fixed = ('tasks', 'first_seed', 'max_steps', 'image_height', 'image_width', 'model',
-                 'sampler_preset', 'imagine')
-        changed = [key for key in fixed if stored.get(key) != wanted[key]]
-        if changed:
-            raise ValueError(f'{out} holds a run with other settings ({", ".join(changed)}: '
-                             f'{[stored.get(k) for k in changed]} there, '
-                             f'{[wanted[k] for k in changed]} now); use another --out')
-        merged = dict(stored)
-        merged['policies'] = list(dict.fromkeys(stored['policies'] + wanted['policies']))
-        merged['seeds'] = max(stored['seeds'], wanted['seeds'])
-        wanted = merged
-    partial = path.with_name(path.name + '.partial')
-    partial.write_text(json.dumps(wanted, indent=2) + '\n', encoding='utf-8')
-    partial.replace(path)
+    def merge(stored: dict, wanted: Mapping) -> dict:
+        return dict(stored, seeds=max(stored['seeds'], wanted['seeds']),
+                    policies=list(dict.fromkeys(stored['policies'] + wanted['policies'])))
+
+    write_settings(out / CONFIG_FILE, config.to_dict(), 'a run',
+                   keys=('tasks', 'first_seed', 'max_steps', 'image_height', 'image_width',
+                         'model', 'sampler_preset', 'imagine'),
+                   show_values=True, merge=merge, sort_keys=False)
 
 
 class PolicyEvaluation:

@@ -4,7 +4,9 @@ A batch (policy-evaluation trials, improvement-loop rollouts) appends one JSON l
 finished item to its results file, flushed and fsynced (:func:`append_record`), so a run
 stopped anywhere resumes after its last whole item; :func:`read_records` skips a torn
 last line. :func:`run_batch` runs the pending items under a progress bar: an item that
-raises is logged to the errors file and skipped, the batch goes on.
+raises is logged to the errors file and skipped, the batch goes on. A run's settings file
+is written once (atomically, :func:`write_json`); :func:`write_settings` checks that a
+resumed run was started with the same settings.
 """
 
 import json
@@ -13,7 +15,7 @@ from pathlib import Path
 import sys
 import time
 import traceback
-from typing import Callable, List, Mapping, Sequence, Tuple, TypeVar, Union
+from typing import Callable, Iterable, List, Mapping, Optional, Sequence, Tuple, TypeVar, Union
 
 from tqdm import tqdm
 
@@ -35,6 +37,49 @@ def append_record(path: Path, record: Mapping) -> None:
         handle.write(('\n' if torn else '') + json.dumps(record, sort_keys=True) + '\n')
         handle.flush()
         os.fsync(handle.fileno())
+
+
+def write_json(path: Path, data: Mapping, sort_keys: bool = True) -> None:
+    """Write ``data`` as indented JSON, atomically (a ``.partial`` file, then a rename)."""
+    partial = path.with_name(path.name + '.partial')
+    partial.write_text(json.dumps(data, indent=2, sort_keys=sort_keys) + '\n', encoding='utf-8')
+    partial.replace(path)
+
+
+def write_settings(path: Path, wanted: Mapping, what: str,
+                   keys: Optional[Iterable[str]] = None, ignore: Sequence[str] = (),
+                   show_values: bool = False,
+                   merge: Optional[Callable[[dict, Mapping], Mapping]] = None,
+                   sort_keys: bool = True) -> None:
+    """Write a run's settings file, or check a resumed run was started with the same ones.
+
+    Args:
+        path: the run's settings file (a JSON object).
+        wanted: the settings of this run.
+        what: the run's name in the error, e.g. 'an experiment'.
+        keys: the settings that must be the same (default: every key of either, sorted).
+        ignore: settings left out of the default ``keys``.
+        show_values: also name the stored and the wanted values in the error.
+        merge: (stored, wanted) -> what a resumed run writes (default: ``wanted``).
+        sort_keys: write the keys sorted.
+
+    Raises:
+        ValueError: one of ``keys`` differs: the folder holds another run.
+
+    """
+    if path.is_file():
+        stored = json.loads(path.read_text(encoding='utf-8'))
+        if keys is None:
+            keys = sorted(key for key in set(wanted) | set(stored) if key not in ignore)
+        changed = [key for key in keys if stored.get(key) != wanted.get(key)]
+        if changed:
+            values = (f': {[stored.get(key) for key in changed]} there, '
+                      f'{[wanted.get(key) for key in changed]} now') if show_values else ''
+            raise ValueError(f'{path.parent} holds {what} with other settings '
+                             f'({", ".join(changed)}{values}); use another --out')
+        if merge is not None:
+            wanted = merge(stored, wanted)
+    write_json(path, wanted, sort_keys=sort_keys)
 
 
 def read_records(path: PathLike) -> List[dict]:

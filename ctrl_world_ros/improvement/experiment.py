@@ -25,6 +25,7 @@ rebuilds exactly the stages it affects. The result: ``report.json``, ``report.md
 after vs before per task). No rclpy.
 """
 
+from contextlib import closing
 from dataclasses import asdict, dataclass, field, replace
 import hashlib
 import json
@@ -38,7 +39,7 @@ from ctrl_world_ros.data.lerobot import is_lerobot_root
 from ctrl_world_ros.evaluation.policy_eval import (
     ERRORS_FILE, Judge, plan_trials, PolicyEvalConfig, PolicyEvaluation, read_results)
 from ctrl_world_ros.evaluation.policy_report import json_safe
-from ctrl_world_ros.evaluation.records import read_records
+from ctrl_world_ros.evaluation.records import read_records, write_json, write_settings
 from ctrl_world_ros.improvement.experiment_report import (
     ARMS, improvement_plot, markdown_experiment)
 from ctrl_world_ros.improvement.experiment_statistics import (
@@ -49,6 +50,7 @@ from ctrl_world_ros.improvement.loop import (
     ROLLOUTS_FILE, write_summary)
 from ctrl_world_ros.improvement.perturbations import ParaphraseConfig
 from ctrl_world_ros.policies.bc import load_bc
+from ctrl_world_ros.robot.validation import check_int
 from ctrl_world_ros.training.bc import BCTrainConfig
 
 PathLike = Union[str, Path]
@@ -60,11 +62,6 @@ NO_JUDGED = 'no judged imagined rollout to fine-tune on'
 DEFAULT_FINETUNE = BCTrainConfig(steps=500, learning_rate=3e-4, warmup_steps=25,
                                  validation_fraction=0.0, validate_every=0)
 """Fine-tuning settings of an experiment unless given."""
-
-
-def _int(name: str, value, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f'{name} must be an integer >= {minimum}, got {value!r}')
 
 
 def policy_spec(folder: PathLike) -> str:
@@ -151,9 +148,9 @@ class ExperimentConfig:
         overlap = sorted(set(self.tasks) & set(self.base_tasks))
         if overlap:
             raise ValueError(f'tasks {overlap} are both downstream and base tasks')
-        _int('eval_seeds', self.eval_seeds, 1)
+        check_int('eval_seeds', self.eval_seeds, 1, 'an integer')
         for name in ('before_first_seed', 'imagine_first_seed', 'after_first_seed'):
-            _int(name, getattr(self, name), 0)
+            check_int(name, getattr(self, name), 0, 'an integer')
         ranges = self.seed_ranges()
         names = list(ranges)
         for number, one in enumerate(names):
@@ -268,24 +265,9 @@ class ExperimentConfig:
         return sorted(omitted)
 
 
-def _write_json(path: Path, data: Mapping) -> None:
-    partial = path.with_name(path.name + '.partial')
-    partial.write_text(json.dumps(data, indent=2, sort_keys=True) + '\n', encoding='utf-8')
-    partial.replace(path)
-
-
 def _check_config_file(out: Path, config: ExperimentConfig) -> None:
     """Write the experiment's settings, or check a resumed one was started with the same."""
-    path = out / CONFIG_FILE
-    wanted = config.to_dict()
-    if path.is_file():
-        stored = json.loads(path.read_text(encoding='utf-8'))
-        changed = sorted(key for key in set(wanted) | set(stored)
-                         if key != 'device' and stored.get(key) != wanted.get(key))
-        if changed:
-            raise ValueError(f'{out} holds an experiment with other settings '
-                             f'({", ".join(changed)}); use another --out')
-    _write_json(path, wanted)
+    write_settings(out / CONFIG_FILE, config.to_dict(), 'an experiment', ignore=('device',))
 
 
 class _Stages:
@@ -301,7 +283,7 @@ class _Stages:
 
     def put(self, name: str, value: Mapping) -> None:
         self._data[name] = dict(value)
-        _write_json(self._path, self._data)
+        write_json(self._path, self._data)
 
 
 def _remove(path: Path) -> None:
@@ -311,6 +293,14 @@ def _remove(path: Path) -> None:
         path.unlink()
 
 
+def _run(runner: Union[PolicyEvaluation, ImprovementLoop], folder: Path, what: str,
+         progress: bool, log: Callable[[str], None]) -> None:
+    """Run a batch's pending items, closing it whatever happens; log how many ran."""
+    with closing(runner):
+        ran, failed = runner.run(progress=progress)
+    log(f'{folder.name}: {ran} {what} run' + (f', {failed} failed' if failed else ''))
+
+
 def _evaluate(config: PolicyEvalConfig, folder: Path, judge: Judge, progress: bool,
               log: Callable[[str], None]) -> None:
     """Run an evaluation's pending trials (nothing to start when none is pending)."""
@@ -318,12 +308,7 @@ def _evaluate(config: PolicyEvalConfig, folder: Path, judge: Judge, progress: bo
     if all(trial.key in done for trial in plan_trials(config)):
         log(f'{folder.name}: done, skipped')
         return
-    evaluation = PolicyEvaluation(config, folder, judge, log=log)
-    try:
-        ran, failed = evaluation.run(progress=progress)
-    finally:
-        evaluation.close()
-    log(f'{folder.name}: {ran} trials run' + (f', {failed} failed' if failed else ''))
+    _run(PolicyEvaluation(config, folder, judge, log=log), folder, 'trials', progress, log)
 
 
 def _imagine(config: ImproveConfig, folder: Path, judge: Judge, progress: bool,
@@ -333,12 +318,7 @@ def _imagine(config: ImproveConfig, folder: Path, judge: Judge, progress: bool,
     if all(rollout.key in done for rollout in plan_rollouts(config)):
         log(f'{folder.name}: done, skipped')
     else:
-        loop = ImprovementLoop(config, folder, judge, log=log)
-        try:
-            ran, failed = loop.run(progress=progress)
-        finally:
-            loop.close()
-        log(f'{folder.name}: {ran} rollouts run' + (f', {failed} failed' if failed else ''))
+        _run(ImprovementLoop(config, folder, judge, log=log), folder, 'rollouts', progress, log)
     return write_summary(folder)
 
 
@@ -471,7 +451,7 @@ def write_experiment_report(config: ExperimentConfig, out: PathLike) -> dict:
     """Write ``report.json``, ``report.md`` and ``improvement.png``; return the report."""
     out = Path(out)
     report = json_safe(summarize_experiment(config, out))
-    _write_json(out / 'report.json', report)
+    write_json(out / 'report.json', report)
     (out / 'report.md').write_text(markdown_experiment(report), encoding='utf-8')
     improvement_plot(report, out / 'improvement.png')
     return report

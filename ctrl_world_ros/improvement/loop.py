@@ -38,7 +38,7 @@ from ctrl_world_ros.evaluation.policy_eval import (
     run_sim_episode, scene_start, Trial)
 from ctrl_world_ros.evaluation.policy_report import human_label
 from ctrl_world_ros.evaluation.ranking import wilson_interval
-from ctrl_world_ros.evaluation.records import read_records, run_batch
+from ctrl_world_ros.evaluation.records import read_records, run_batch, write_settings
 from ctrl_world_ros.improvement.perturbations import (
     ParaphraseConfig, Paraphraser, Perturbation, plan_perturbations)
 from ctrl_world_ros.model.loading import LoadedModel
@@ -46,6 +46,7 @@ from ctrl_world_ros.policies.bc import BCConfig
 from ctrl_world_ros.policies.registry import JointInterpolationPolicy, make_policy
 from ctrl_world_ros.robot.camera import VIEWS
 from ctrl_world_ros.robot.description import RobotDescription
+from ctrl_world_ros.robot.validation import check_int
 from ctrl_world_ros.rollout.engine import ImaginationEngine
 from ctrl_world_ros.rollout.initial_observation import from_droid_episode, InitialObservation
 from ctrl_world_ros.rollout.session import observation_from_episode
@@ -67,11 +68,6 @@ NOT_JUDGED = 'not judged: awaiting a human label (ctrl-world evaluate label)'
 LEROBOT_VIEW_KEYS = {'exterior_1': 'exterior_image_1_left',
                      'exterior_2': 'exterior_image_2_left', 'wrist': 'wrist_image_left'}
 """LeRobotWriter frame key of each view."""
-
-
-def _positive_int(name: str, value, minimum: int = 1) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f'{name} must be an integer >= {minimum}, got {value!r}')
 
 
 @dataclass(frozen=True)
@@ -148,8 +144,8 @@ class ImproveConfig:
         make_policy(self.policy, 0).close()
         for name in ('seeds', 'rollouts', 'max_steps', 'prelude_steps', 'image_height',
                      'image_width'):
-            _positive_int(name, getattr(self, name))
-        _positive_int('first_seed', self.first_seed, 0)
+            check_int(name, getattr(self, name), 1, 'an integer')
+        check_int('first_seed', self.first_seed, 0, 'an integer')
         for name in ('paraphrase_fraction', 'arm_fraction'):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
@@ -244,20 +240,14 @@ def _no_judge(first_images, final_images, calibration, instruction) -> Judgement
 
 def _check_config_file(out: Path, config: ImproveConfig) -> None:
     """Write the run's settings, or check a resumed run was started with the same ones."""
-    path = out / CONFIG_FILE
+    def merge(stored: dict, wanted: Mapping) -> dict:
+        return dict(wanted, seeds=max(stored['seeds'], config.seeds),
+                    rollouts=max(stored['rollouts'], config.rollouts))
+
     wanted = config.to_dict()
-    if path.is_file():
-        stored = json.loads(path.read_text(encoding='utf-8'))
-        changed = [key for key in wanted if key not in ('seeds', 'rollouts', 'device')
-                   and stored.get(key) != wanted[key]]
-        if changed:
-            raise ValueError(f'{out} holds an improvement run with other settings '
-                             f'({", ".join(changed)}); use another --out')
-        wanted = dict(wanted, seeds=max(stored['seeds'], config.seeds),
-                      rollouts=max(stored['rollouts'], config.rollouts))
-    partial = path.with_name(path.name + '.partial')
-    partial.write_text(json.dumps(wanted, indent=2, sort_keys=True) + '\n', encoding='utf-8')
-    partial.replace(path)
+    write_settings(out / CONFIG_FILE, wanted, 'an improvement run',
+                   keys=[key for key in wanted if key not in ('seeds', 'rollouts', 'device')],
+                   merge=merge)
 
 
 class ImprovementLoop:

@@ -50,6 +50,7 @@ from ctrl_world_ros.policies.blob_features import (blob_features, check_colors,
                                                    PLANE_SCALE)
 from ctrl_world_ros.robot.description import ARM_DOF, DROID_RESET_POSE
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
+from ctrl_world_ros.robot.validation import check_int
 
 VIEWS = ('exterior_1', 'exterior_2', 'wrist')
 """The views a DROID observation may hold (``PolicyObservation.images`` keys)."""
@@ -84,11 +85,6 @@ def instruction_words(instruction: str) -> Tuple[str, ...]:
 def build_vocabulary(instructions: Iterable[str]) -> Tuple[str, ...]:
     """Return the sorted distinct words of ``instructions`` (a :class:`BCConfig` vocabulary)."""
     return tuple(sorted({word for text in instructions for word in instruction_words(text)}))
-
-
-def _check_int(name: str, value, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f'{name} must be an int >= {minimum}, got {value!r}')
 
 
 @dataclass(frozen=True)
@@ -155,19 +151,19 @@ class BCConfig:
             if isinstance(value, str) or not isinstance(value, Iterable):
                 raise ValueError(f'{name} must be a sequence, got {value!r}')
             object.__setattr__(self, name, tuple(value))
-        _check_int('chunk', self.chunk, 1)
-        _check_int('execute', self.execute, 1)
+        check_int('chunk', self.chunk, 1)
+        check_int('execute', self.execute, 1)
         if self.execute > self.chunk:
             raise ValueError(f'execute must be <= chunk ({self.chunk}), got {self.execute!r}')
         for name in ('view_features', 'hidden', 'word_dim', 'max_words'):
-            _check_int(name, getattr(self, name), 1)
+            check_int(name, getattr(self, name), 1)
         if not self.channels:
             raise ValueError('channels must name at least one conv stage')
         for value in self.channels:
-            _check_int('each of channels', value, 1)
+            check_int('each of channels', value, 1)
         smallest = 2 ** len(self.channels)
-        _check_int('image_height', self.image_height, smallest)
-        _check_int('image_width', self.image_width, smallest)
+        check_int('image_height', self.image_height, smallest)
+        check_int('image_width', self.image_width, smallest)
         unknown = [view for view in self.views if view not in VIEWS]
         if not self.views or unknown or len(set(self.views)) != len(self.views):
             raise ValueError(f'views must be distinct names out of {VIEWS}, got {self.views!r}')
@@ -182,8 +178,8 @@ class BCConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f'{name} must be a bool, got {getattr(self, name)!r}')
         object.__setattr__(self, 'blob_colors', check_colors(self.blob_colors))
-        _check_int('blob_count', self.blob_count, 1)
-        _check_int('blob_heads', self.blob_heads, 0)
+        check_int('blob_count', self.blob_count, 1)
+        check_int('blob_heads', self.blob_heads, 0)
         for name in ('blob_heads', 'blob_calibrated'):
             if getattr(self, name) and not self.blob_features:
                 raise ValueError(f'{name} needs blob_features=True')

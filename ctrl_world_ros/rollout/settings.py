@@ -16,6 +16,7 @@ from types import MappingProxyType
 from typing import Any, Mapping, Tuple
 
 from ctrl_world_ros.robot.description import RobotDescription
+from ctrl_world_ros.robot.validation import is_int
 
 
 class SetupError(RuntimeError):
@@ -58,10 +59,6 @@ def check_joint_prefix(prefix: str) -> None:
 def resolve_joint_prefix(robot_model: str, prefix: str) -> str:
     """Return the joint prefix with 'auto' resolved to '<robot_model>_'."""
     return f'{robot_model}_' if prefix == AUTO_PREFIX else prefix
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
 
 
 @dataclass(frozen=True)
@@ -115,9 +112,9 @@ class ImaginationSettings:
             fail('adapter', self.adapter, "an adapter spec such as 'tracking' or 'official:PATH'")
         for name in ('torch_threads', 'steps', 'seed'):
             value = getattr(self, name)
-            if not _is_int(value) or value < 0:
+            if not is_int(value) or value < 0:
                 fail(name, value, 'an integer >= 0')
-        if not _is_int(self.chunk_steps) or self.chunk_steps < 1:
+        if not is_int(self.chunk_steps) or self.chunk_steps < 1:
             fail('chunk_steps', self.chunk_steps, 'an integer >= 1')
         if isinstance(self.guidance, bool) or not isinstance(self.guidance, (int, float)) \
                 or (self.guidance != 0.0 and not self.guidance >= 1.0):

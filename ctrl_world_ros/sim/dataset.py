@@ -33,6 +33,7 @@ from ctrl_world_ros.bag.episode_metadata import EpisodeMetadata
 from ctrl_world_ros.bag.episode_writer import EpisodeWriter
 from ctrl_world_ros.robot.actions import step_time_ns as control_step_time_ns
 from ctrl_world_ros.robot.description import DROID_CONTROL_HZ, gripper_to_finger
+from ctrl_world_ros.robot.validation import check_int
 from ctrl_world_ros.sim.behaviours import (
     Behaviour, BehaviourConfig, BEHAVIOURS, DEFAULT_MIX, make_behaviour)
 from ctrl_world_ros.sim.cameras import VIEWS
@@ -94,9 +95,7 @@ class DatasetConfig:
         """Validate every field."""
         for name, minimum in (('episodes', 1), ('seed', 0), ('max_steps', 2),
                               ('hold_steps', 0), ('image_height', 8), ('image_width', 8)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-                raise ValueError(f'{name} must be an int >= {minimum}, got {value!r}')
+            check_int(name, getattr(self, name), minimum)
         object.__setattr__(self, 'tasks', tuple(check_task_name(t) for t in self.tasks))
         if not self.tasks:
             raise ValueError('tasks must name at least one task')
@@ -318,8 +317,7 @@ def generate_dataset(config: DatasetConfig, out, workers: int = 1,
         progress: show a tqdm progress bar.
 
     """
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f'workers must be an int >= 1, got {workers!r}')
+    check_int('workers', workers, 1)
     out = Path(out)
     _prepare_folder(config, out)
     done = read_index(out)

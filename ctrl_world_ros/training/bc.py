@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from ctrl_world_ros.policies.bc import BCConfig, BCNetwork, BCPolicy, images_to_tensor
 from ctrl_world_ros.robot.description import ARM_DOF
+from ctrl_world_ros.robot.validation import check_int
 from ctrl_world_ros.training.demonstrations import BCDataset, DemoFilter, PathLike
 
 LOSSES = ('l1', 'mse')
@@ -73,9 +74,7 @@ class BCTrainConfig:
         for name, minimum in (('steps', 1), ('batch_size', 1), ('warmup_steps', 0),
                               ('shift', 0), ('validate_every', 0), ('log_every', 1),
                               ('seed', 0)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-                raise ValueError(f'{name} must be an int >= {minimum}, got {value!r}')
+            check_int(name, getattr(self, name), minimum)
         for name in ('learning_rate', 'weight_decay', 'grad_clip', 'gripper_weight',
                      'jitter', 'validation_fraction'):
             value = getattr(self, name)

@@ -31,6 +31,7 @@ from ctrl_world_ros.policies.bc import BCConfig, build_vocabulary
 from ctrl_world_ros.policies.blob_features import blob_feature_series, feature_count
 from ctrl_world_ros.robot.actions import normalize_joint_velocity
 from ctrl_world_ros.robot.description import ARM_DOF, finger_to_gripper
+from ctrl_world_ros.robot.validation import check_int
 from ctrl_world_ros.sim.dataset import SIM_METADATA_NAME
 
 PathLike = Union[str, Path]
@@ -76,9 +77,7 @@ class DemoFilter:
         object.__setattr__(self, 'behaviours', _check_names('behaviours', self.behaviours))
         if not isinstance(self.success_only, bool):
             raise ValueError(f'success_only must be a bool, got {self.success_only!r}')
-        if isinstance(self.max_episodes, bool) or not isinstance(self.max_episodes, int) \
-                or self.max_episodes < 0:
-            raise ValueError(f'max_episodes must be an int >= 0, got {self.max_episodes!r}')
+        check_int('max_episodes', self.max_episodes, 0)
 
     def accepts(self, reader: EpisodeReader) -> bool:
         """Return whether the episode of ``reader`` passes the filter (metadata only)."""

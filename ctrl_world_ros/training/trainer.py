@@ -33,6 +33,7 @@ from tqdm import tqdm
 from ctrl_world_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from ctrl_world_ros.model.sampler import get_sampler_preset
 from ctrl_world_ros.model.world_model import CtrlWorldModel
+from ctrl_world_ros.robot.validation import check_int
 from ctrl_world_ros.rollout.history import HistoryConfig
 from ctrl_world_ros.rollout.predictor import predict_future_latents
 from ctrl_world_ros.training.latent_cache import LatentCache
@@ -89,9 +90,7 @@ class TrainConfig:
         for name, minimum in (('steps', 1), ('batch_size', 1), ('warmup_steps', 0),
                               ('cycle_steps', 0), ('checkpoint_every', 1),
                               ('validate_every', 0), ('log_every', 1), ('seed', 0)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-                raise ValueError(f'{name} must be an int >= {minimum}, got {value!r}')
+            check_int(name, getattr(self, name), minimum)
         if self.cycle_steps and self.warmup_steps >= self.cycle_steps:
             raise ValueError(f'warmup_steps ({self.warmup_steps}) must be shorter than '
                              f'cycle_steps ({self.cycle_steps})')
