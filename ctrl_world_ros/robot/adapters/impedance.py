@@ -38,7 +38,9 @@ The gripper (:class:`GripperModel`) follows its position command after a delay o
 whole steps, closing a fraction of the remaining gap per step at most a rate limit.
 
 The parameters (a few per joint, about 50 in all) are fit by L-BFGS on a smoothed
-absolute error of the chunk positions plus a weak pull toward a shared physical prior;
+absolute error of the chunk positions plus a weak pull toward a shared physical prior
+(and, with ``shrink_weight``, of each per-joint parameter toward its mean over the
+joints: the shipped file's recipe, which generalises best to unseen episodes);
 chunks during which the controller was halted (every joint still to 1e-7 rad while
 commanded) are left out of the fit. The result is readable JSON.
 """
