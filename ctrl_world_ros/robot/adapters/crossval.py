@@ -182,7 +182,7 @@ def _shipped_impedance_fit() -> ImpedanceFitConfig:
 
 
 def recipe_fitter(recipe: ImpedanceAdapter, budget: RefitBudget = RefitBudget()) -> Fitter:
-    """A fitter that refits the structure and fit settings of an impedance file.
+    """Return a fitter that refits the structure and fit settings of an impedance file.
 
     Cross-validates a recipe other than the shipped one (``adapter eval
     --cross-validate --refit NAME=PATH``): each fold fits ``recipe.config`` with
