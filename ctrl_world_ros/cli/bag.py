@@ -25,6 +25,7 @@ from ctrl_world_ros.bag.episode_reader import EpisodeReader
 from ctrl_world_ros.bag.errors import BagError
 from ctrl_world_ros.bag.playback import PlaybackConfig, resolve_bag_path
 from ctrl_world_ros.bag.topics import IMAGE_TOPICS, IMAGE_TYPE
+from ctrl_world_ros.cli.arguments import add_command_group, add_quiet
 from ctrl_world_ros.ros.node_config import CHOICES, WorldModelNodeConfig
 
 EXPORT_EVERY = 15
@@ -32,10 +33,9 @@ EXPORT_EVERY = 15
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``bag`` command group to the ``ctrl-world`` subparsers."""
-    parser = subparsers.add_parser(
-        'bag', help='play, replay the actions of, export or recover recorded episodes',
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    commands = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
+    parser, commands = add_command_group(
+        subparsers, 'bag',
+        'play, replay the actions of, export or recover recorded episodes', __doc__)
     _add_play(commands)
     _add_replay(commands)
     _add_export(commands)
@@ -75,7 +75,7 @@ def _add_play(commands: argparse._SubParsersAction) -> None:
     play.add_argument('--queue-depth', type=int, default=PlaybackConfig.min_queue_depth,
                       help='minimum publisher queue depth, keep last (default '
                            f'{PlaybackConfig.min_queue_depth})')
-    play.add_argument('--quiet', action='store_true', help='no progress bar')
+    add_quiet(play)
     play.add_argument('--ros-args', nargs=argparse.REMAINDER, default=None, dest='ros_args',
                       help='ROS arguments for the player node, e.g. --ros-args -r '
                            '/joint_states:=/robot/joint_states (must come last)')
@@ -128,7 +128,7 @@ def _add_replay(commands: argparse._SubParsersAction) -> None:
                         help='replay at most this many command steps (default 0: all)')
     replay.add_argument('--torch-threads', type=int, default=0,
                         help='torch CPU threads (default 0: torch default; 1 on a busy CPU)')
-    replay.add_argument('--quiet', action='store_true', help='no progress bar')
+    add_quiet(replay)
     replay.set_defaults(handler=run_replay)
 
 

@@ -18,6 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
+from ctrl_world_ros.cli.arguments import add_command_group, add_quiet
 from ctrl_world_ros.cli.policy_evaluation import add_commands as add_policy_commands
 from ctrl_world_ros.data.episode_frames import find_episodes
 from ctrl_world_ros.evaluation.comparison import paired_comparison
@@ -35,10 +36,9 @@ from ctrl_world_ros.ros.world_model_setup import default_history_indices, load_w
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``evaluate`` command group to the ``ctrl-world`` subparsers."""
-    parser = subparsers.add_parser(
-        'evaluate', help='measure world models (prediction quality, policy ranking)',
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    commands = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
+    parser, commands = add_command_group(
+        subparsers, 'evaluate',
+        'measure world models (prediction quality, policy ranking)', __doc__)
     quality = commands.add_parser(
         'quality', help='open-loop prediction quality (PSNR / SSIM, moving region)',
         description='Score world models on held-out episodes; writes quality.json, '
@@ -76,7 +76,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                               'keeps in place (ctrl_world_ros.evaluation.persistence)')
     quality.add_argument('--batch-size', type=int, default=4, help='clips per forward')
     quality.add_argument('--seed', type=int, default=0, help='sampling seed')
-    quality.add_argument('--quiet', action='store_true', help='no progress bars')
+    add_quiet(quality, 'no progress bars')
     quality.set_defaults(handler=run_quality)
     add_policy_commands(commands)
     return parser

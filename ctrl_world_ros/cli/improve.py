@@ -20,6 +20,7 @@ from pathlib import Path
 import sys
 
 from ctrl_world_ros.cli import improve_experiment
+from ctrl_world_ros.cli.arguments import add_command_group, add_no_human_labels, add_quiet
 from ctrl_world_ros.cli.rollout_arguments import add_rollout_arguments, rollout_settings
 from ctrl_world_ros.improvement.loop import (
     export_rollouts, ImproveConfig, ImprovementLoop, write_summary)
@@ -27,10 +28,9 @@ from ctrl_world_ros.improvement.loop import (
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``improve`` command group to the ``ctrl-world`` subparsers."""
-    parser = subparsers.add_parser(
-        'improve', help='find successful trajectories in imagination and export them',
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    commands = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
+    parser, commands = add_command_group(
+        subparsers, 'improve',
+        'find successful trajectories in imagination and export them', __doc__)
     run = commands.add_parser(
         'run', help='imagine perturbed rollouts, judge them, export the kept ones',
         description='Roll the policy out in the world model from each task scene with '
@@ -52,26 +52,27 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     run.add_argument('--seeds', type=int, default=10, help='scenes per task')
     run.add_argument('--first-seed', type=int, default=0, help='simulator seed of scene 0')
     add_rollout_arguments(run)
-    run.add_argument('--out', required=True, metavar='DIR', help='run folder')
-    run.add_argument('--unfiltered', action='store_true',
-                     help='also export every judged rollout to DIR/unfiltered (control)')
-    run.add_argument('--no-human-labels', action='store_true',
-                     help='ignore human labels in the episode files')
-    run.add_argument('--quiet', action='store_true', help='no progress bar')
+    _add_export_arguments(run, 'run folder',
+                          'also export every judged rollout to DIR/unfiltered (control)')
     run.set_defaults(handler=run_loop)
 
     export = commands.add_parser('export', help="export a run's rollouts (again)",
                                  description='Rebuild the LeRobot dataset(s) and the report '
                                              'of a run, using human labels where given.')
-    export.add_argument('--out', required=True, metavar='DIR', help='the run folder')
-    export.add_argument('--unfiltered', action='store_true',
-                        help='also export every judged rollout to DIR/unfiltered')
-    export.add_argument('--no-human-labels', action='store_true',
-                        help='ignore human labels in the episode files')
-    export.add_argument('--quiet', action='store_true', help='no progress bar')
+    _add_export_arguments(export, 'the run folder',
+                          'also export every judged rollout to DIR/unfiltered')
     export.set_defaults(handler=run_export)
     improve_experiment.add_command(commands)
     return parser
+
+
+def _add_export_arguments(parser: argparse.ArgumentParser, out_help: str,
+                          unfiltered_help: str) -> None:
+    """Add the options of the export that ``run`` ends with and ``export`` redoes."""
+    parser.add_argument('--out', required=True, metavar='DIR', help=out_help)
+    parser.add_argument('--unfiltered', action='store_true', help=unfiltered_help)
+    add_no_human_labels(parser)
+    add_quiet(parser)
 
 
 def run_loop(args: argparse.Namespace) -> int:

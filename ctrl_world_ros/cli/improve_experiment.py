@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 import sys
 
+from ctrl_world_ros.cli.arguments import add_quiet
 from ctrl_world_ros.cli.rollout_arguments import add_rollout_arguments, rollout_settings
 from ctrl_world_ros.improvement.experiment import (
     DEFAULT_FINETUNE, ExperimentConfig, run_experiment)
@@ -57,7 +58,7 @@ def add_command(commands: argparse._SubParsersAction) -> None:
     parser.add_argument('--record-evaluations', action='store_true',
                         help='write the simulator episodes of the evaluations to MCAP')
     parser.add_argument('--out', required=True, metavar='DIR', help='experiment folder')
-    parser.add_argument('--quiet', action='store_true', help='no progress bars')
+    add_quiet(parser, 'no progress bars')
     parser.set_defaults(handler=run_experiment_command)
 
 

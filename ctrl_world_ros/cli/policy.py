@@ -9,6 +9,7 @@ drive the robot with it.
 
 import argparse
 
+from ctrl_world_ros.cli.arguments import add_command_group
 from ctrl_world_ros.policies.openpi_protocol import DEFAULT_PORT
 from ctrl_world_ros.policies.policy_server import serve
 from ctrl_world_ros.policies.registry import make_policy
@@ -16,10 +17,8 @@ from ctrl_world_ros.policies.registry import make_policy
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``policy`` command group to the ``ctrl-world`` subparsers."""
-    parser = subparsers.add_parser(
-        'policy', help='serve policies over the openpi websocket protocol',
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    commands = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
+    parser, commands = add_command_group(
+        subparsers, 'policy', 'serve policies over the openpi websocket protocol', __doc__)
     command = commands.add_parser('serve', help='serve a policy spec to openpi clients')
     command.add_argument('--policy', required=True, metavar='SPEC',
                          help='policy spec: hold, joints:Q1,...,Q7[@STEPS], scripted:NAME')

@@ -20,10 +20,11 @@ from typing import Callable, List
 from ctrl_world_ros.bag.episode_reader import EpisodeReader
 from ctrl_world_ros.bag.export import export_contact_sheet, export_episode_video
 from ctrl_world_ros.bag.rewrite import set_episode_outcome
+from ctrl_world_ros.cli.arguments import (
+    add_image_size, add_no_human_labels, add_quiet, add_world_model)
 from ctrl_world_ros.evaluation.policy_eval import (
     DEFAULT_TASKS, PolicyEvalConfig, PolicyEvaluation, read_results)
 from ctrl_world_ros.evaluation.policy_report import HUMAN_PREFIX, json_safe, write_report
-from ctrl_world_ros.model.sampler import SAMPLER_PRESETS
 
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
@@ -45,20 +46,15 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     policies.add_argument('--max-steps', type=int, default=225,
                           help='step budget per episode (15 = 1 s)')
     policies.add_argument('--out', required=True, metavar='DIR', help='run folder')
-    policies.add_argument('--model', default='default', help='world model')
-    policies.add_argument('--sampler', default='fast', choices=sorted(SAMPLER_PRESETS),
-                          help='sampler preset of the world model')
-    policies.add_argument('--device', default='cpu', help='torch device of the world model')
-    policies.add_argument('--height', type=int, default=192, help='simulator image height')
-    policies.add_argument('--width', type=int, default=320, help='simulator image width')
+    add_world_model(policies)
+    add_image_size(policies)
     policies.add_argument('--no-imagine', action='store_true',
                           help='simulator episodes only (real rates, judge agreement)')
     policies.add_argument('--no-record', action='store_true', help='write no MCAP episodes')
     policies.add_argument('--report-only', action='store_true',
                           help='run nothing; rebuild the report from results.jsonl')
-    policies.add_argument('--no-human-labels', action='store_true',
-                          help='ignore human labels in the episode files')
-    policies.add_argument('--quiet', action='store_true', help='no progress bar')
+    add_no_human_labels(policies)
+    add_quiet(policies)
     policies.set_defaults(handler=run_policies)
 
     label = commands.add_parser(

@@ -6,9 +6,9 @@ budget, the simulator's image size and the world model.
 
 import argparse
 
+from ctrl_world_ros.cli.arguments import add_image_size, add_world_model
 from ctrl_world_ros.improvement.loop import IMAGINATIONS
 from ctrl_world_ros.improvement.perturbations import ParaphraseConfig
-from ctrl_world_ros.model.sampler import SAMPLER_PRESETS
 
 
 def add_rollout_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,12 +32,8 @@ def add_rollout_arguments(parser: argparse.ArgumentParser) -> None:
                              'stdin, one paraphrase per line on stdout')
     parser.add_argument('--no-template-paraphrases', action='store_true',
                         help='do not use the built-in template paraphrases')
-    parser.add_argument('--height', type=int, default=192, help='simulator image height')
-    parser.add_argument('--width', type=int, default=320, help='simulator image width')
-    parser.add_argument('--model', default='default', help='world model')
-    parser.add_argument('--sampler', default='fast', choices=sorted(SAMPLER_PRESETS),
-                        help='sampler preset of the world model')
-    parser.add_argument('--device', default='cpu', help='torch device of the world model')
+    add_image_size(parser)
+    add_world_model(parser)
     parser.add_argument('--imagine-in', default='world_model', choices=IMAGINATIONS,
                         help="where the rollouts run: the world model, or 'simulator' (an "
                              'upper-bound control: a perfect world model)')

@@ -9,6 +9,7 @@ import argparse
 from dataclasses import replace
 import json
 
+from ctrl_world_ros.cli.arguments import add_command_group, add_quiet
 from ctrl_world_ros.sim.behaviours import BEHAVIOURS, DEFAULT_MIX
 from ctrl_world_ros.sim.dataset import DatasetConfig, generate_dataset, summarize
 from ctrl_world_ros.sim.tasks import BASE_TASK_NAMES, TASK_NAMES
@@ -16,10 +17,8 @@ from ctrl_world_ros.sim.tasks import BASE_TASK_NAMES, TASK_NAMES
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``sim`` command group to the ``ctrl-world`` subparsers."""
-    parser = subparsers.add_parser(
-        'sim', help='reference simulator tools (synthetic dataset)',
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    commands = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
+    parser, commands = add_command_group(
+        subparsers, 'sim', 'reference simulator tools (synthetic dataset)', __doc__)
     generate = commands.add_parser(
         'generate', help='generate or resume the synthetic DROID dataset (MCAP episodes)',
         description='Generate scripted simulator episodes as MCAP files. Episode i is a '
@@ -56,7 +55,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                           default=defaults.behaviour.action_noise,
                           help='std of the noise on the scripted velocity actions (wider '
                                'state coverage for behaviour cloning)')
-    generate.add_argument('--quiet', action='store_true', help='no progress bar')
+    add_quiet(generate)
     generate.set_defaults(handler=run_generate)
     return parser
 

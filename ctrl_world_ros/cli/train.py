@@ -14,6 +14,7 @@ from dataclasses import replace
 import json
 from pathlib import Path
 
+from ctrl_world_ros.cli.arguments import add_quiet
 from ctrl_world_ros.training.composite_pipeline import run_composite
 from ctrl_world_ros.training.pipeline import run_recipe
 from ctrl_world_ros.training.recipes import CompositeRecipe, get_recipe, RECIPES
@@ -41,7 +42,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                         help='diffusion steps (default: from the recipe)')
     parser.add_argument('--workers', type=int, default=1,
                         help='processes reading episodes into the frame cache')
-    parser.add_argument('--quiet', action='store_true', help='no progress bars')
+    add_quiet(parser, 'no progress bars')
     parser.set_defaults(handler=run_train)
     return parser
 
