@@ -46,7 +46,7 @@ def paraphrase_config(args: argparse.Namespace) -> ParaphraseConfig:
 
 
 def rollout_settings(args: argparse.Namespace) -> dict:
-    """Return the ImproveConfig / ExperimentConfig fields of parsed arguments."""
+    """Return the RolloutSettings fields (ImproveConfig, ExperimentConfig) of parsed arguments."""
     return {'rollouts': args.rollouts, 'max_steps': args.max_steps,
             'paraphrase_fraction': args.paraphrase_fraction,
             'arm_fraction': args.arm_fraction, 'arm_offset_rad': args.arm_offset,

@@ -26,7 +26,7 @@ after vs before per task). No rclpy.
 """
 
 from contextlib import closing
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 import hashlib
 import json
 from pathlib import Path
@@ -47,7 +47,7 @@ from ctrl_world_ros.improvement.experiment_statistics import (
 from ctrl_world_ros.improvement.finetune import finetune_policy, finetuned_fingerprint
 from ctrl_world_ros.improvement.loop import (
     export_rollouts, ImproveConfig, ImprovementLoop, plan_rollouts, read_rollouts,
-    ROLLOUTS_FILE, write_summary)
+    ROLLOUTS_FILE, RolloutSettings, write_summary)
 from ctrl_world_ros.improvement.perturbations import ParaphraseConfig
 from ctrl_world_ros.policies.bc import load_bc
 from ctrl_world_ros.robot.validation import check_int
@@ -70,7 +70,7 @@ def policy_spec(folder: PathLike) -> str:
 
 
 @dataclass(frozen=True)
-class ExperimentConfig:
+class ExperimentConfig(RolloutSettings):
     """What the experiment runs.
 
     Attributes:
@@ -83,25 +83,14 @@ class ExperimentConfig:
         after_first_seed: simulator seed of the first after-evaluation episode (fresh:
             the three seed ranges must not overlap).
         imagine_seeds: imagined scenes per downstream task.
-        rollouts: imagined rollouts per scene (rollout 0 unperturbed).
-        max_steps: the policy's step budget per episode, imagined and real (15 = 1 s).
-        paraphrase_fraction: chance that a perturbed rollout tells a paraphrase.
-        arm_fraction: chance that a perturbed rollout starts from a random arm state.
-        arm_offset_rad: largest per-joint offset of a random arm state, rad.
-        prelude_steps: steps of the joint motion to a random arm state.
-        paraphrases: where paraphrases come from.
-        image_height: simulator image height (evaluations and imagined scenes), px.
-        image_width: simulator image width, px.
-        model: world model (checkpoint folder, 'default', or 'random:NAME').
-        sampler_preset: diffusion sampler preset of the world model.
-        device: torch device of the world model.
-        imagination: where the rollouts run: 'world_model' (the experiment), or
-            'simulator' (an upper-bound control: a perfect world model; simulator data).
         finetune: the fine-tuning settings (both fine-tunes).
         replay: MCAP demonstrations (files or folders) mixed into both fine-tunes, e.g.
             the base policy's training data; stored resolved.
         record_evaluations: write the simulator episodes of the evaluations to MCAP.
 
+    The imagined rollouts run as its :class:`RolloutSettings` fields say; ``max_steps``
+    is also the step budget of the simulator evaluations, ``image_height`` and
+    ``image_width`` their image size.
     """
 
     base_policy: str
@@ -112,19 +101,6 @@ class ExperimentConfig:
     imagine_first_seed: int = 2_000_000
     after_first_seed: int = 3_000_000
     imagine_seeds: int = 10
-    rollouts: int = 8
-    max_steps: int = 225
-    paraphrase_fraction: float = 0.5
-    arm_fraction: float = 0.5
-    arm_offset_rad: float = 0.25
-    prelude_steps: int = 30
-    paraphrases: ParaphraseConfig = field(default_factory=ParaphraseConfig)
-    image_height: int = 192
-    image_width: int = 320
-    model: str = 'default'
-    sampler_preset: str = 'fast'
-    device: str = 'cpu'
-    imagination: str = 'world_model'
     finetune: BCTrainConfig = DEFAULT_FINETUNE
     replay: Tuple[str, ...] = ()
     record_evaluations: bool = False
@@ -186,13 +162,7 @@ class ExperimentConfig:
         """Return the improvement loop's settings (the base policy on the downstream tasks)."""
         return ImproveConfig(
             policy=policy_spec(self.base_policy), tasks=self.tasks, seeds=self.imagine_seeds,
-            first_seed=self.imagine_first_seed, rollouts=self.rollouts,
-            max_steps=self.max_steps, paraphrase_fraction=self.paraphrase_fraction,
-            arm_fraction=self.arm_fraction, arm_offset_rad=self.arm_offset_rad,
-            prelude_steps=self.prelude_steps, paraphrases=self.paraphrases,
-            image_height=self.image_height, image_width=self.image_width, model=self.model,
-            sampler_preset=self.sampler_preset, device=self.device,
-            imagination=self.imagination)
+            first_seed=self.imagine_first_seed, **self.rollout_settings())
 
     def evaluation_config(self, policy_folder: PathLike, first_seed: int) -> PolicyEvalConfig:
         """Return a simulator-only evaluation of a BC policy folder (it must exist)."""

@@ -21,7 +21,7 @@ policy's part of each episode only (the arm's prelude cut), the task text being 
 policy was told. No rclpy.
 """
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 import json
 from pathlib import Path
 import shutil
@@ -70,18 +70,11 @@ LEROBOT_VIEW_KEYS = {'exterior_1': 'exterior_image_1_left',
 """LeRobotWriter frame key of each view."""
 
 
-@dataclass(frozen=True)
-class ImproveConfig:
-    """What the loop imagines and how.
+@dataclass(frozen=True, kw_only=True)
+class RolloutSettings:
+    """How the imagined rollouts run: the fields ImproveConfig and ExperimentConfig share.
 
     Attributes:
-        policy: the policy spec (``policies/registry.py``), e.g. 'bc:runs/bc'.
-        tasks: simulator task names (their scenes give the initial observations).
-        initial: instead of tasks, episode files whose first frame starts the rollouts
-            (MCAP episodes or DROID-format annotation JSON); each file is one scene.
-        instruction: the instruction of the ``initial`` scenes ('' : each file's own).
-        seeds: scenes per task (seed first_seed + i; not used with ``initial``).
-        first_seed: simulator seed of the first scene.
         rollouts: imagined rollouts per scene (rollout 0 unperturbed).
         max_steps: the policy's step budget per rollout (15 steps = 1 s).
         paraphrase_fraction: chance that a perturbed rollout tells a paraphrase.
@@ -100,12 +93,6 @@ class ImproveConfig:
 
     """
 
-    policy: str
-    tasks: Tuple[str, ...] = ()
-    initial: Tuple[str, ...] = ()
-    instruction: str = ''
-    seeds: int = 10
-    first_seed: int = 0
     rollouts: int = 8
     max_steps: int = 225
     paraphrase_fraction: float = 0.5
@@ -119,6 +106,34 @@ class ImproveConfig:
     sampler_preset: str = 'fast'
     device: str = 'cpu'
     imagination: str = 'world_model'
+
+    def rollout_settings(self) -> dict:
+        """Return the :class:`RolloutSettings` fields, by name."""
+        return {item.name: getattr(self, item.name) for item in fields(RolloutSettings)}
+
+
+@dataclass(frozen=True)
+class ImproveConfig(RolloutSettings):
+    """What the loop imagines and how.
+
+    Attributes:
+        policy: the policy spec (``policies/registry.py``), e.g. 'bc:runs/bc'.
+        tasks: simulator task names (their scenes give the initial observations).
+        initial: instead of tasks, episode files whose first frame starts the rollouts
+            (MCAP episodes or DROID-format annotation JSON); each file is one scene.
+        instruction: the instruction of the ``initial`` scenes ('' : each file's own).
+        seeds: scenes per task (seed first_seed + i; not used with ``initial``).
+        first_seed: simulator seed of the first scene.
+
+    The rollouts run as its :class:`RolloutSettings` fields say.
+    """
+
+    policy: str
+    tasks: Tuple[str, ...] = ()
+    initial: Tuple[str, ...] = ()
+    instruction: str = ''
+    seeds: int = 10
+    first_seed: int = 0
 
     def __post_init__(self) -> None:
         """Validate every field (the policy spec is built once here)."""
@@ -171,7 +186,9 @@ class ImproveConfig:
         data = asdict(self)
         data['tasks'] = list(self.tasks)
         data['initial'] = list(self.initial)
-        return data
+        # Its own fields first, as before the rollout settings were shared.
+        return {**{key: value for key, value in data.items()
+                   if key not in RolloutSettings.__dataclass_fields__}, **data}
 
 
 @dataclass(frozen=True)
