@@ -20,7 +20,6 @@ Camera-info topics default to the ``camera_info`` sibling of their image topic.
 """
 
 from dataclasses import dataclass, field, fields, replace
-import difflib
 import math
 import os
 from pathlib import Path
@@ -35,8 +34,8 @@ from ctrl_world_ros.bag.topics import (  # noqa: F401 (part of this module's int
     camera_info_sibling, resolve_topics, TOPIC_FIELDS, TOPIC_PRESETS, TopicNames)
 from ctrl_world_ros.robot.camera import VIEWS  # noqa: F401 (as above)
 from ctrl_world_ros.rollout.settings import (  # noqa: F401 (as above)
-    AUTO_PREFIX, check_joint_prefix, fail, IMAGINATION_CHOICES, ImaginationSettings,
-    resolve_joint_prefix, SetupError)
+    AUTO_PREFIX, check_choice, check_joint_prefix, fail, IMAGINATION_CHOICES,
+    ImaginationSettings, resolve_joint_prefix, SetupError)
 
 
 MODEL_CONFIG_NAMES = ('default', 'latent_default', 'svd', 'tiny')
@@ -270,16 +269,7 @@ class RobotNodeConfig(ParameterTable):
 
     def __post_init__(self):
         """Coerce the ROS parameter types and validate every field."""
-        for item in fields(self):
-            object.__setattr__(self, item.name,
-                               _coerce(item.name, item.type, getattr(self, item.name)))
-        for name, allowed in self.CHOICES.items():
-            value = getattr(self, name)
-            if value not in allowed:
-                close = difflib.get_close_matches(value, allowed, n=1)
-                hint = f'; did you mean {close[0]!r}?' if close else ''
-                raise ValueError(f'parameter {name} must be one of {allowed}, got '
-                                 f'{value!r}{hint}')
+        coerce_parameters(self)
         if self.chunk_steps < 1:
             _fail('chunk_steps', self.chunk_steps, 'an integer >= 1')
         if self.max_queued_steps < self.chunk_steps:
@@ -497,6 +487,18 @@ def parameters_markdown() -> str:
 
 
 _fail = fail
+
+
+def coerce_parameters(config: Any) -> None:
+    """Coerce a node config's fields to their ROS parameter types; check its ``CHOICES``.
+
+    A value outside its choices is refused naming the closest allowed one.
+    """
+    for item in fields(config):
+        object.__setattr__(config, item.name,
+                           _coerce(item.name, item.type, getattr(config, item.name)))
+    for name, allowed in config.CHOICES.items():
+        check_choice(name, getattr(config, name), allowed)
 
 
 def _coerce(name: str, kind: Any, value: Any) -> Any:

@@ -13,7 +13,7 @@ Also here: the camera calibration file the node reads (``calibration_file``), a 
 object mapping view name -> ``CameraCalibration.to_dict()``.
 """
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 import difflib
 import json
 from pathlib import Path
@@ -22,8 +22,8 @@ from typing import ClassVar, Dict, Mapping, Tuple, Union
 
 from ctrl_world_ros.policies.base import CameraCalibration
 from ctrl_world_ros.ros.node_config import (
-    _coerce, check_joint_prefix, fail, param, ParameterTable, resolve_joint_prefix, shared,
-    SHARED_CHOICES, TOPIC_PRESETS, VIEWS)
+    check_joint_prefix, coerce_parameters, fail, param, ParameterTable, resolve_joint_prefix,
+    shared, SHARED_CHOICES, TOPIC_PRESETS, VIEWS)
 
 MODES = ('chunk', 'stream')
 """``mode`` values: one JointTrajectory per chunk (sim time), or one action per 15 Hz tick."""
@@ -149,16 +149,7 @@ class PolicyClientConfig(ParameterTable):
 
     def __post_init__(self) -> None:
         """Coerce the ROS parameter types and validate every field."""
-        for item in fields(self):
-            object.__setattr__(self, item.name,
-                               _coerce(item.name, item.type, getattr(self, item.name)))
-        for name, allowed in self.CHOICES.items():
-            value = getattr(self, name)
-            if value not in allowed:
-                close = difflib.get_close_matches(value, allowed, n=1)
-                hint = f'; did you mean {close[0]!r}?' if close else ''
-                raise ValueError(f'parameter {name} must be one of {allowed}, got '
-                                 f'{value!r}{hint}')
+        coerce_parameters(self)
         if not self.policy.strip():
             fail('policy', self.policy, "a policy spec such as 'hold' or 'openpi:HOST:PORT'")
         for name in ('seed', 'open_loop_horizon', 'max_steps'):
