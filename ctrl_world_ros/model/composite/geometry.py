@@ -275,9 +275,10 @@ class GeometryBuilder:
                     static_valid[f, view] = self._lands_inside(matrix)
                     continue
                 future_link[f, view] = self._top_link(future_bits[f, view] & ~carry)
-                self._link_sources(future_bits[f, view] & ~carry, every_link,
-                                   bits_ref[view] & ~carry, reference, future[f], cams_ref[view],
-                                   cams[view], source[f, view], valid[f, view], on_top=True)
+                self._link_sources(future_bits[f, view] & ~carry, every_link, bits_ref[view],
+                                   reference, future[f], cams_ref[view], cams[view],
+                                   source[f, view], valid[f, view], top=future_link[f, view],
+                                   top_now=reference_link[view])
         return replace(geometry, reference_source=source, reference_valid=valid,
                        reference_homography=homography, reference_static_valid=static_valid,
                        future_link=future_link, reference_link=reference_link)
@@ -297,19 +298,21 @@ class GeometryBuilder:
     def _link_sources(self, bits: np.ndarray, moved: int, bits_now: np.ndarray,
                       current: np.ndarray, future: np.ndarray, camera_now: CameraCalibration,
                       camera: CameraCalibration, source: np.ndarray, valid: np.ndarray,
-                      on_top: bool = False) -> None:
+                      top: Optional[np.ndarray] = None,
+                      top_now: Optional[np.ndarray] = None) -> None:
         """Fill ``source`` [H, W, 2] and ``valid`` [H, W] for the moving links of one view.
 
         Each arm pixel belongs to the most distal link covering it (the hand in front of
-        the forearm); a moving link's pixels take their source from its affine image
-        motion, valid where the current frame shows that link there (``on_top``: as the
-        most distal link there, so not behind another one).
+        the forearm; ``top``: :meth:`_top_link` of ``bits`` when already known); a moving
+        link's pixels take their source from its affine image motion, valid where the
+        current frame shows that link there (given ``top_now``, the current frame's
+        :meth:`_top_link`: as the most distal link there, so not behind another one).
         """
         covered = bits > 0
         if not covered.any():
             return
-        top = self._top_link(bits)
-        top_now = self._top_link(bits_now) if on_top else None
+        if top is None:
+            top = self._top_link(bits)
         height, width = bits.shape
         for index in np.unique(top[covered]):
             if not (moved >> int(index)) & 1:
@@ -322,7 +325,7 @@ class GeometryBuilder:
             cols, rows = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
             inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
             same = np.zeros(len(uv), bool)
-            if on_top:
+            if top_now is not None:
                 same[inside] = top_now[rows[inside], cols[inside]] == index
             else:
                 same[inside] = (bits_now[rows[inside], cols[inside]] >> int(index)) & 1 > 0
