@@ -24,6 +24,7 @@ import torch
 from ctrl_world_ros.robot.actions import normalize_joint_velocity
 from ctrl_world_ros.robot.description import (
     ARM_DOF, DROID_CONTROL_HZ, DROID_RESET_POSE, RobotDescription, TCP_OFFSET)
+from ctrl_world_ros.robot.validation import PositiveFields
 from ctrl_world_ros.sim.tracking import load_tracking_calibration, TrackingParams
 
 DOWN = np.diag([1.0, -1.0, -1.0])
@@ -153,8 +154,8 @@ def _clip_norm(vector: np.ndarray, limit: float) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class MotionConfig:
-    """Gains and limits of grasp-point motion.
+class MotionConfig(PositiveFields):
+    """Gains and limits of grasp-point motion (each a positive finite number).
 
     Attributes:
         position_gain: Cartesian position gain, 1/s.
@@ -176,13 +177,6 @@ class MotionConfig:
     nullspace_gain: float = 0.5
     joint_gain: float = 2.0
     max_joint_speed: float = 0.8
-
-    def __post_init__(self) -> None:
-        """Validate that every field is a positive finite number."""
-        for name, value in self.__dict__.items():
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
-                    math.isfinite(value) and value > 0):
-                raise ValueError(f'{name} must be a positive number, got {value!r}')
 
 
 class MotionController:

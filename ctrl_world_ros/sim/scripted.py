@@ -20,6 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from ctrl_world_ros.robot.actions import normalize_joint_velocity
 from ctrl_world_ros.robot.description import ARM_DOF, DROID_RESET_POSE
+from ctrl_world_ros.robot.validation import PositiveFields
 from ctrl_world_ros.sim.vocabulary import TABLE_TOP_Z
 
 _DOWN = np.diag([1.0, -1.0, -1.0])
@@ -28,7 +29,7 @@ _PUSH_LEAD = 0.08
 
 
 @dataclass(frozen=True)
-class ExpertConfig:
+class ExpertConfig(PositiveFields):
     """Gains and geometry of the scripted experts.
 
     Attributes:
@@ -57,12 +58,6 @@ class ExpertConfig:
     approach_height: float = 0.10
     lift_height: float = 0.18
     phase_timeout: int = 75
-
-    def __post_init__(self) -> None:
-        """Validate that every field is a positive finite number."""
-        for name, value in self.__dict__.items():
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f'{name} must be a positive number, got {value!r}')
 
 
 @dataclass(frozen=True)
