@@ -44,6 +44,7 @@ from ctrl_world_ros.policies.perception import (
 from ctrl_world_ros.policies.referring import (
     find_blocks, locate_target, match_blocks, resolve_target)
 from ctrl_world_ros.robot.description import DROID_RESET_POSE
+from ctrl_world_ros.robot.validation import check_range
 from ctrl_world_ros.sim.tasks import MOVED_THRESHOLD, SIDES, SIZES
 from ctrl_world_ros.sim.vocabulary import BLOCK_COLORS, SceneSpec
 
@@ -96,8 +97,7 @@ class ImageJudgeConfig:
                     0.0 < value <= 1.0):
                 raise ValueError(f'{name} must be in (0, 1], got {value!r}')
         for name in ('towel_margin', 'region_margin'):
-            if not -0.1 <= getattr(self, name) <= 0.1:
-                raise ValueError(f'{name} must be in [-0.1, 0.1] m, got {getattr(self, name)!r}')
+            check_range(name, getattr(self, name), -0.1, 0.1, ' m')
         if len(self.towel_size) != 2 or not all(0.0 < s <= 1.0 for s in self.towel_size):
             raise ValueError(f'towel_size must be two sizes in (0, 1] m, got '
                              f'{self.towel_size!r}')

@@ -30,6 +30,7 @@ from typing import Dict, List, Mapping, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from ctrl_world_ros.robot.description import ARM_DOF
+from ctrl_world_ros.robot.validation import check_range
 
 PathLike = Union[str, Path]
 
@@ -262,8 +263,7 @@ def plan_perturbations(seed: int, count: int, instruction: str,
     """
     for name, value in (('paraphrase_fraction', paraphrase_fraction),
                         ('arm_fraction', arm_fraction)):
-        if not 0.0 <= value <= 1.0:
-            raise ValueError(f'{name} must be in [0, 1], got {value!r}')
+        check_range(name, value, 0.0, 1.0)
     rng = np.random.default_rng([int(seed), 0x1A7E])
     plans = [Perturbation(0, instruction, False, None)]
     for index in range(1, count):

@@ -33,6 +33,7 @@ from ctrl_world_ros.policies.pinhole import (
 from ctrl_world_ros.policies.segmentation import (
     Blob, CHROMATIC_COLORS, color_mask, find_blobs, SegmentationConfig, to_hsv)
 from ctrl_world_ros.robot.arm_geometry import arm_capsules, robot_mask
+from ctrl_world_ros.robot.validation import check_range
 
 EXTERIOR_VIEWS = ('exterior_1', 'exterior_2')
 """The exterior views a policy localises objects in."""
@@ -136,8 +137,7 @@ class PerceptionConfig:
             value = getattr(self, name)
             if not 0.0 < value <= 1.0:
                 raise ValueError(f'{name} must be in (0, 1] m, got {value!r}')
-        if not 1.0 <= self.robot_margin <= 3.0:
-            raise ValueError(f'robot_margin must be in [1, 3], got {self.robot_margin!r}')
+        check_range('robot_margin', self.robot_margin, 1.0, 3.0)
         if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or not (
                 1 <= self.candidates <= 10):
             raise ValueError(f'candidates must be an int in [1, 10], got {self.candidates!r}')

@@ -12,6 +12,7 @@ from typing import Sequence, Tuple
 import numpy as np
 
 from ctrl_world_ros.policies.base import CameraCalibration
+from ctrl_world_ros.robot.validation import check_range
 
 
 def pixel_rays(calibration: CameraCalibration,
@@ -90,10 +91,8 @@ class HandEyeCalibration:
         """Validate the numbers."""
         if len(self.position) != 3 or not all(abs(float(v)) < 0.5 for v in self.position):
             raise ValueError(f'position must be 3 numbers within 0.5 m, got {self.position!r}')
-        if not -80.0 <= self.tilt_deg <= 80.0:
-            raise ValueError(f'tilt_deg must be in [-80, 80], got {self.tilt_deg!r}')
-        if not 10.0 <= self.fovy_deg <= 150.0:
-            raise ValueError(f'fovy_deg must be in [10, 150], got {self.fovy_deg!r}')
+        check_range('tilt_deg', self.tilt_deg, -80.0, 80.0)
+        check_range('fovy_deg', self.fovy_deg, 10.0, 150.0)
 
     def optical_in_flange(self) -> np.ndarray:
         """Pose [4, 4] of the optical frame (x right, y down, z forward) in the flange frame."""

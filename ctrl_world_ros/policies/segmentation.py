@@ -12,6 +12,7 @@ from typing import List, Tuple
 import cv2
 import numpy as np
 
+from ctrl_world_ros.robot.validation import check_range
 from ctrl_world_ros.sim.vocabulary import COLORS
 
 
@@ -49,12 +50,8 @@ class SegmentationConfig:
         """Validate the thresholds."""
         for name in ('min_saturation', 'orange_min_saturation', 'min_value',
                      'white_max_saturation', 'white_min_value'):
-            value = getattr(self, name)
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f'{name} must be in [0, 1], got {value!r}')
-        if not 1.0 <= self.max_hue_distance <= 90.0:
-            raise ValueError(f'max_hue_distance must be in [1, 90] degrees, got '
-                             f'{self.max_hue_distance!r}')
+            check_range(name, getattr(self, name), 0.0, 1.0)
+        check_range('max_hue_distance', self.max_hue_distance, 1.0, 90.0, ' degrees')
         if not 0.0 <= self.min_blob_fraction < 0.1:
             raise ValueError(f'min_blob_fraction must be in [0, 0.1), got '
                              f'{self.min_blob_fraction!r}')

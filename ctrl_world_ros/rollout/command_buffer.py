@@ -18,6 +18,7 @@ from typing import Callable, List, Optional
 import numpy as np
 
 from ctrl_world_ros.robot.actions import normalize_joint_velocity, rad_per_s_to_droid
+from ctrl_world_ros.robot.validation import check_range
 
 VELOCITY_UNITS = ('droid', 'rad_s')
 
@@ -52,8 +53,7 @@ class CommandBufferConfig:
         if self.velocity_units not in VELOCITY_UNITS:
             raise ValueError(f'velocity_units must be one of {VELOCITY_UNITS}, got '
                              f'{self.velocity_units!r}')
-        if not 0.0 <= self.initial_gripper <= 1.0:
-            raise ValueError(f'initial_gripper must be in [0, 1], got {self.initial_gripper!r}')
+        check_range('initial_gripper', self.initial_gripper, 0.0, 1.0)
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from typing import Dict, Optional, Tuple
 import numpy as np
 
 from ctrl_world_ros.robot.description import ARM_DOF, DROID_RESET_POSE
+from ctrl_world_ros.robot.validation import check_range
 from ctrl_world_ros.sim.scripted import ExpertConfig, ScriptedExpert
 
 BEHAVIOURS = ('expert', 'missed_grasp', 'wrong_object', 'drop', 'explore')
@@ -53,9 +54,7 @@ class BehaviourConfig:
     def __post_init__(self) -> None:
         """Validate the ranges."""
         for name in ('action_noise', 'gripper_toggle_prob'):
-            value = getattr(self, name)
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f'{name} must be in [0, 1], got {value!r}')
+            check_range(name, getattr(self, name), 0.0, 1.0)
         for name in ('explore_speed', 'explore_range'):
             if not getattr(self, name) > 0:
                 raise ValueError(f'{name} must be > 0, got {getattr(self, name)!r}')

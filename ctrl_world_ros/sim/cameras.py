@@ -24,6 +24,8 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ctrl_world_ros.robot.validation import check_range
+
 EXTERIOR_VIEWS = ('exterior_1', 'exterior_2')
 """Names of the exterior cameras (left, right)."""
 
@@ -72,11 +74,8 @@ class CameraRandomization:
         _range('elevation', self.elevation, 0.0, 89.0)
         if len(self.look_at) != 3 or not all(math.isfinite(v) for v in self.look_at):
             raise ValueError(f'look_at must be 3 finite numbers (m), got {self.look_at!r}')
-        if not 0.0 <= self.look_at_jitter <= 0.5:
-            raise ValueError(f'look_at_jitter must be in [0, 0.5] m, got '
-                             f'{self.look_at_jitter!r}')
-        if not 0.0 <= self.roll <= 45.0:
-            raise ValueError(f'roll must be in [0, 45] deg, got {self.roll!r}')
+        check_range('look_at_jitter', self.look_at_jitter, 0.0, 0.5, ' m')
+        check_range('roll', self.roll, 0.0, 45.0, ' deg')
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,7 @@ from types import MappingProxyType
 from typing import Tuple
 
 from ctrl_world_ros.robot.description import DROID_CONTROL_HZ, RobotDescription
+from ctrl_world_ros.robot.validation import check_range
 
 TABLE_TOP_Z = 0.0
 """Height of the table top in the base frame, m."""
@@ -69,8 +70,7 @@ class BlockSpec:
         """Validate the colour and size."""
         if self.color not in COLORS:
             raise ValueError(f'unknown block colour {self.color!r} (choices: {sorted(COLORS)})')
-        if not 0.01 <= self.size <= 0.08:
-            raise ValueError(f'block size must be in [0.01, 0.08] m, got {self.size!r}')
+        check_range('block size', self.size, 0.01, 0.08, ' m')
 
     @property
     def mass(self) -> float:
@@ -132,16 +132,12 @@ class SceneSpec:
         if not self.blocks:
             raise ValueError('the scene needs at least one block')
         for name in ('bowl_inner_radius', 'bowl_height', 'region_size'):
-            value = getattr(self, name)
-            if not 0.01 <= value <= 0.3:
-                raise ValueError(f'{name} must be in [0.01, 0.3] m, got {value!r}')
+            check_range(name, getattr(self, name), 0.01, 0.3, ' m')
         if len(self.towel_size) != 2 or not all(0.05 <= s <= 0.5 for s in self.towel_size):
             raise ValueError(f'towel_size must be two sizes in [0.05, 0.5] m, got '
                              f'{self.towel_size!r}')
         for name in ('exterior_fovy', 'wrist_fovy'):
-            value = getattr(self, name)
-            if not 10.0 <= value <= 150.0:
-                raise ValueError(f'{name} must be in [10, 150] degrees, got {value!r}')
+            check_range(name, getattr(self, name), 10.0, 150.0, ' degrees')
         for name in ('render_width', 'render_height'):
             value = getattr(self, name)
             if not isinstance(value, int) or not 16 <= value <= 4096:
