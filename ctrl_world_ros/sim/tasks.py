@@ -271,20 +271,31 @@ class Task:
         return self.evaluate(episode, state).instruction_followed
 
 
-class PickPlaceTask(Task):
+class OneBlockOntoTask(Task):
+    """Base of the tasks that put one of three blocks onto a fixed object, ``goal``."""
+
+    goal = ''
+
+    def sample(self, rng: np.random.Generator) -> TaskEpisode:
+        """Draw the blocks, their placements around ``goal`` and the instruction.
+
+        Three blocks of different colours, the first the target and the others its
+        distractors, placed with ``goal`` without overlap; the instruction names the target.
+        """
+        blocks = self._pick_blocks(rng, 3)
+        placements = self._place(rng, (self.goal,) + blocks)
+        return TaskEpisode(self.name, self._instruction(rng, target=blocks[0]), blocks[0],
+                           self.goal, blocks[1:], placements)
+
+
+class PickPlaceTask(OneBlockOntoTask):
     """Put one block into the bowl (two distractor blocks)."""
 
     name = 'pick_place'
+    goal = 'bowl'
     templates = ('put the {target} block in the bowl',
                  'place the {target} block into the bowl',
                  'pick up the {target} block and put it in the bowl')
-
-    def sample(self, rng: np.random.Generator) -> TaskEpisode:
-        """Draw the blocks, their placements around the bowl and the instruction."""
-        blocks = self._pick_blocks(rng, 3)
-        placements = self._place(rng, ('bowl',) + blocks)
-        return TaskEpisode(self.name, self._instruction(rng, target=blocks[0]), blocks[0],
-                           'bowl', blocks[1:], placements)
 
     def success(self, episode: TaskEpisode, state: SimState) -> bool:
         """Return whether the target's centre is inside the bowl, below the rim, not held."""
@@ -466,19 +477,13 @@ class PushToRegionTask(Task):
                 and episode.target not in state.held)
 
 
-class PlaceOnTowelTask(Task):
+class PlaceOnTowelTask(OneBlockOntoTask):
     """Put one block on the towel (two distractor blocks)."""
 
     name = 'place_on_towel'
+    goal = 'towel'
     templates = ('put the {target} block on the towel',
                  'place the {target} block onto the towel')
-
-    def sample(self, rng: np.random.Generator) -> TaskEpisode:
-        """Draw the blocks and placements around the towel."""
-        blocks = self._pick_blocks(rng, 3)
-        placements = self._place(rng, ('towel',) + blocks)
-        return TaskEpisode(self.name, self._instruction(rng, target=blocks[0]), blocks[0],
-                           'towel', blocks[1:], placements)
 
     def success(self, episode: TaskEpisode, state: SimState) -> bool:
         """Return whether the target rests on the towel (centre over it), not held."""
