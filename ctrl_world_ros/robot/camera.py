@@ -1,4 +1,4 @@
-"""Pinhole camera calibration of a view, and projection of base-frame points into it.
+"""Pinhole intrinsics and calibration of a view, and projection of base-frame points into it.
 
 A calibrated DROID rig knows, per camera, its intrinsics and where its optical frame sits
 in the robot base frame (exterior cameras: fixed extrinsics; the wrist camera: the flange
@@ -30,17 +30,16 @@ def pinhole_intrinsics(height: int, width: int,
 
 
 @dataclass(frozen=True)
-class CameraCalibration:
-    """Pinhole calibration of one view (no distortion), as a calibrated DROID rig has.
+class CameraIntrinsics:
+    """Pinhole intrinsics of one view (pixels; pixel (0, 0) = centre of the top-left pixel).
 
     Attributes:
-        width: image width the intrinsics refer to, pixels.
-        height: image height the intrinsics refer to, pixels.
+        width: image width, pixels.
+        height: image height, pixels.
         fx: focal length along x, pixels.
         fy: focal length along y, pixels.
-        cx: principal point x, pixels (pixel (0, 0) = centre of the top-left pixel).
+        cx: principal point x, pixels.
         cy: principal point y, pixels.
-        pose: [4, 4] optical frame (x right, y down, z forward) in the robot base frame, m.
 
     """
 
@@ -50,6 +49,40 @@ class CameraCalibration:
     fy: float
     cx: float
     cy: float
+
+    @classmethod
+    def from_fovy(cls, fovy_deg: float, width: int, height: int) -> 'CameraIntrinsics':
+        """Intrinsics of a MuJoCo camera with vertical field of view ``fovy_deg`` degrees."""
+        focal = 0.5 * height / math.tan(math.radians(fovy_deg) / 2)
+        return cls(width=width, height=height, fx=focal, fy=focal, cx=(width - 1) / 2,
+                   cy=(height - 1) / 2)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """Return the camera matrix K [3, 3]."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def camera_info(self) -> dict:
+        """Fields of a ``sensor_msgs/CameraInfo`` (K, D, R, P row-major lists, no ROS)."""
+        k = self.matrix
+        p = np.concatenate([k, np.zeros((3, 1))], axis=1)
+        return {'width': self.width, 'height': self.height, 'distortion_model': 'plumb_bob',
+                'd': [0.0] * 5, 'k': k.ravel().tolist(), 'r': np.eye(3).ravel().tolist(),
+                'p': p.ravel().tolist()}
+
+
+@dataclass(frozen=True)
+class CameraCalibration(CameraIntrinsics):
+    """Pinhole calibration of one view (no distortion), as a calibrated DROID rig has.
+
+    The intrinsics (width, height, fx, fy, cx, cy: :class:`CameraIntrinsics`, validated
+    here) and where the camera is.
+
+    Attributes:
+        pose: [4, 4] optical frame (x right, y down, z forward) in the robot base frame, m.
+
+    """
+
     pose: np.ndarray = field(default_factory=lambda: np.eye(4))
 
     def __post_init__(self) -> None:
@@ -65,11 +98,6 @@ class CameraCalibration:
         if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
             raise ValueError(f'pose must be a finite 4x4 matrix, got shape {pose.shape}')
         object.__setattr__(self, 'pose', pose)
-
-    @property
-    def matrix(self) -> np.ndarray:
-        """Return the camera matrix K [3, 3]."""
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     def resized(self, width: int, height: int) -> 'CameraCalibration':
         """Return the calibration of the same camera for images resized to width x height."""

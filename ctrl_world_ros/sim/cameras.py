@@ -24,6 +24,7 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ctrl_world_ros.robot.camera import CameraIntrinsics
 from ctrl_world_ros.robot.validation import check_range
 
 EXTERIOR_VIEWS = ('exterior_1', 'exterior_2')
@@ -136,48 +137,6 @@ def sample_exterior_poses(rng: np.random.Generator,
                                       math.sin(elevation)])
         poses[name] = CameraPose(tuple(look_at + offset), tuple(look_at), roll)
     return poses
-
-
-@dataclass(frozen=True)
-class CameraIntrinsics:
-    """Pinhole intrinsics of one view (pixels; pixel (0, 0) = centre of the top-left pixel).
-
-    Attributes:
-        width: image width, pixels.
-        height: image height, pixels.
-        fx: focal length along x, pixels.
-        fy: focal length along y, pixels.
-        cx: principal point x, pixels.
-        cy: principal point y, pixels.
-
-    """
-
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-    @classmethod
-    def from_fovy(cls, fovy_deg: float, width: int, height: int) -> 'CameraIntrinsics':
-        """Intrinsics of a MuJoCo camera with vertical field of view ``fovy_deg`` degrees."""
-        focal = 0.5 * height / math.tan(math.radians(fovy_deg) / 2)
-        return cls(width=width, height=height, fx=focal, fy=focal, cx=(width - 1) / 2,
-                   cy=(height - 1) / 2)
-
-    @property
-    def matrix(self) -> np.ndarray:
-        """Return the camera matrix K [3, 3]."""
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
-
-    def camera_info(self) -> dict:
-        """Fields of a ``sensor_msgs/CameraInfo`` (K, D, R, P row-major lists, no ROS)."""
-        k = self.matrix
-        p = np.concatenate([k, np.zeros((3, 1))], axis=1)
-        return {'width': self.width, 'height': self.height, 'distortion_model': 'plumb_bob',
-                'd': [0.0] * 5, 'k': k.ravel().tolist(), 'r': np.eye(3).ravel().tolist(),
-                'p': p.ravel().tolist()}
 
 
 def project(points: np.ndarray, intrinsics: CameraIntrinsics,
