@@ -24,14 +24,11 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ctrl_world_ros.robot.camera import CameraIntrinsics
+from ctrl_world_ros.robot.camera import CameraIntrinsics, VIEWS
 from ctrl_world_ros.robot.validation import check_range
 
-EXTERIOR_VIEWS = ('exterior_1', 'exterior_2')
-"""Names of the exterior cameras (left, right)."""
-
-VIEWS = EXTERIOR_VIEWS + ('wrist',)
-"""Names of all camera views, in DROID order (exterior 1, exterior 2, wrist)."""
+EXTERIOR_VIEWS = VIEWS[:2]
+"""Names of the exterior cameras (left, right): the first two of the rig's ``VIEWS``."""
 
 _OPTICAL_FROM_MUJOCO = np.diag([1.0, -1.0, -1.0])
 
