@@ -6,13 +6,7 @@ import json
 import pytest
 
 from ctrl_world_ros.model.config import (
-    config_names,
-    get_config,
-    TextConfig,
-    UNetConfig,
-    VAEConfig,
-    WorldModelConfig,
-)
+    config_names, get_config, TextConfig, UNetConfig, VAEConfig, WorldModelConfig)
 from ctrl_world_ros.model.droid_stats import DROID_POSE_P01, DROID_POSE_P99
 
 
