@@ -9,11 +9,13 @@ observation starts two episodes of the same policy (built afresh with the same s
 - the **imagined** one in the world model (an ``ImaginationEngine`` started from the same
   first images and joints), judged by the image judge (or later by a human label).
 
-Both run until the step budget or until the policy says it is done (``policy.done``, for
-policies that have it), both are recorded to MCAP in the node's episode format, and one
-JSON line per trial is appended to ``results.jsonl`` (flushed and fsynced, so an
-interrupted run resumes after its last whole trial). A trial that raises is logged to
-``errors.jsonl`` and skipped. No rclpy: the ROS path is ``policy_client_node``.
+Both run through the episode runner (``policies/runtime.py``; the simulator and the world
+model as its environments: ``evaluation/environments.py``) until the step budget or until
+the policy says it is done (``policy.done``, for policies that have it), both are recorded
+to MCAP in the node's episode format, and one JSON line per trial is appended to
+``results.jsonl`` (flushed and fsynced, so an interrupted run resumes after its last whole
+trial). A trial that raises is logged to ``errors.jsonl`` and skipped. No rclpy: the ROS
+path is ``policy_client_node`` (the same runner).
 """
 
 from dataclasses import asdict, dataclass, field
@@ -25,22 +27,18 @@ from typing import Callable, Dict, List, Mapping, Optional, Tuple, TYPE_CHECKING
 import cv2
 import numpy as np
 
-from ctrl_world_ros.bag import message_dicts as msg
-from ctrl_world_ros.bag import topics as T
 from ctrl_world_ros.bag.episode_metadata import EpisodeMetadata
 from ctrl_world_ros.bag.episode_writer import EpisodeWriter
+from ctrl_world_ros.evaluation.environments import (  # noqa: F401 (scene_start re-exported)
+    copy_views, ImaginedEnvironment, OpenWriter, scene_start, SimEnvironment)
 from ctrl_world_ros.evaluation.records import read_records, run_batch, write_settings
 from ctrl_world_ros.model.loading import LoadedModel
-from ctrl_world_ros.policies.base import (
-    CameraCalibration, check_action_chunk, Policy, PolicyObservation)
+from ctrl_world_ros.policies.base import CameraCalibration, Policy
 from ctrl_world_ros.policies.registry import make_policy
-from ctrl_world_ros.robot.actions import ARM_DOF, normalize_joint_velocity, step_time_ns
-from ctrl_world_ros.robot.camera import RigCalibration, VIEWS
-from ctrl_world_ros.robot.description import gripper_to_finger
+from ctrl_world_ros.policies.runtime import PolicyAgent, run_episode, Stage
 from ctrl_world_ros.robot.validation import check_int
 from ctrl_world_ros.rollout.engine import ImaginationEngine
 from ctrl_world_ros.rollout.initial_observation import InitialObservation
-from ctrl_world_ros.rollout.replay import ImaginedStepWriter
 from ctrl_world_ros.rollout.session import build_engine, load_world_model
 from ctrl_world_ros.rollout.settings import ImaginationSettings
 from ctrl_world_ros.sim.tasks import TASKS
@@ -175,25 +173,6 @@ class EpisodeResult:
     extra: Dict[str, object] = field(default_factory=dict)
 
 
-def _observation(images: Mapping[str, np.ndarray], joints: np.ndarray, gripper: float,
-                 instruction: str, step: int,
-                 calibration: Mapping[str, CameraCalibration]) -> PolicyObservation:
-    return PolicyObservation(images=dict(images), joint_position=np.array(joints),
-                             gripper_position=float(np.clip(gripper, 0.0, 1.0)),
-                             instruction=instruction, step=step, calibration=calibration)
-
-
-def _policy_done(policy: Policy) -> bool:
-    return bool(getattr(policy, 'done', False))
-
-
-def _next_actions(policy: Policy, observation: PolicyObservation, left: int) -> np.ndarray:
-    actions = check_action_chunk(policy.infer(observation), policy.name)[:left]
-    actions[:, :ARM_DOF] = normalize_joint_velocity(actions[:, :ARM_DOF])
-    actions[:, ARM_DOF] = np.clip(actions[:, ARM_DOF], 0.0, 1.0)
-    return actions
-
-
 def _episode_metadata(trial: Trial, kind: str, model_name: str, checkpoint_hash: str,
                       instruction: str, extra: Optional[Mapping[str, object]] = None
                       ) -> EpisodeMetadata:
@@ -204,14 +183,19 @@ def _episode_metadata(trial: Trial, kind: str, model_name: str, checkpoint_hash:
                'policy': trial.policy, 'task': trial.task, **(extra or {})})
 
 
-class _NullWriter:
-    """Stands in for an EpisodeWriter when recording is off."""
+def _recording(path: Optional[Path], trial: Trial, kind: str, model_name: str,
+               checkpoint_hash: str, extra: Optional[Mapping[str, object]]
+               ) -> Optional[OpenWriter]:
+    """Return how an environment opens the episode's file (None: not recorded)."""
+    if path is None:
+        return None
 
-    def write(self, *args, **kwargs) -> None:
-        """Drop the message."""
+    def open_writer(instruction: str) -> EpisodeWriter:
+        metadata = _episode_metadata(trial, kind, model_name, checkpoint_hash, instruction,
+                                     extra)
+        return EpisodeWriter(path.with_name(path.name + '.partial'), metadata, overwrite=True)
 
-    def flush_chunk(self) -> None:
-        """Nothing to flush."""
+    return open_writer
 
 
 def _finish_episode(writer: Optional[EpisodeWriter], path: Optional[Path], success: bool,
@@ -220,21 +204,6 @@ def _finish_episode(writer: Optional[EpisodeWriter], path: Optional[Path], succe
     if writer is not None:
         writer.close(outcome='success' if success else 'failure', labeller=labeller)
         writer.path.replace(path)
-
-
-def scene_start(observation, task: str, seed: int,
-                calibration: Optional[RigCalibration] = None) -> InitialObservation:
-    """Return a simulator scene's first observation (``DroidSimEnv.reset``'s) as a start.
-
-    ``calibration`` is the rig's (``DroidSimEnv.rig_calibration()``), for the world model's
-    arm masks; without it the imagined episode runs uncalibrated.
-    """
-    return InitialObservation(
-        images=np.stack([np.asarray(observation.images[view]) for view in VIEWS]),
-        joint_position=np.array(observation.joint_position),
-        gripper_position=float(np.clip(observation.gripper_position, 0.0, 1.0)),
-        instruction=observation.instruction, source=f'sim:{task}:{seed}',
-        calibration=calibration)
 
 
 @dataclass(frozen=True)
@@ -252,6 +221,12 @@ class Prelude:
 
     policy: Policy
     steps: int
+
+
+def _stages(policy: Policy, prelude: Optional[Prelude], max_steps: int) -> List[Stage]:
+    """Return the runner's stages of an episode: the prelude (if any), then the policy."""
+    stages = [] if prelude is None else [Stage(PolicyAgent(prelude.policy), prelude.steps)]
+    return stages + [Stage(PolicyAgent(policy), max_steps)]
 
 
 def _close_episode(policy: Policy, prelude: Optional[Prelude],
@@ -275,65 +250,25 @@ def run_sim_episode(env: 'DroidSimEnv', trial: Trial, config: PolicyEvalConfig,
     ``extra`` holds 'instruction' (the task's), 'calibration', 'start' (the scene's first
     observation) and 'policy_start_step'.
     """
-    # The simulator (MuJoCo, the 'sim' extra) is imported where an episode runs in it, so
-    # that importing this module needs no MuJoCo.
-    from ctrl_world_ros.sim.dataset import SimObservationWriter
-
     started = time.perf_counter()
-    observation = env.reset(task=trial.task, seed=trial.seed)
-    calibration = env.calibration()
-    task_instruction = observation.instruction
-    told = task_instruction if instruction is None else instruction
-    start = scene_start(observation, trial.task, trial.seed, env.rig_calibration())
+    environment = SimEnvironment(env, trial.task, trial.seed, instruction, _recording(
+        path, trial, 'real', 'simulator', '', extra))
     policy = make_policy(trial.policy, trial.seed)
-    policy.reset(told)
-    writer = None
-    if path is not None:
-        metadata = _episode_metadata(trial, 'real', 'simulator', '', told, extra)
-        writer = EpisodeWriter(path.with_name(path.name + '.partial'), metadata,
-                               overwrite=True)
-        writer.register_default_topics()
-    sink = writer if writer is not None else _NullWriter()
-    recorder = SimObservationWriter(sink, env) if writer is not None else None
-    first = {view: np.array(image) for view, image in observation.images.items()}
-    steps = 0
-
-    def drive(actor: Policy, budget: int) -> None:
-        """Run ``actor`` in the simulator for up to ``budget`` steps."""
-        nonlocal observation, steps
-        end = steps + budget
-        while steps < end and not _policy_done(actor):
-            actions = _next_actions(actor, _observation(
-                observation.images, observation.joint_position, observation.gripper_position,
-                told, steps, calibration), end - steps)
-            for action in actions:
-                sink.write(T.ACTION, msg.float_array(action), step_time_ns(0, steps))
-                observation = env.step(action)
-                steps += 1
-                if recorder is not None:
-                    recorder.write(observation, step_time_ns(0, steps))
-            sink.flush_chunk()
-
     try:
-        sink.write(T.INSTRUCTION, msg.string(told), 0)
-        if recorder is not None:
-            recorder.write(observation, 0)
-        if prelude is not None:
-            prelude.policy.reset(told)
-            drive(prelude.policy, prelude.steps)
-        policy_start = steps
-        drive(policy, config.max_steps)
+        policy_start = run_episode(environment, _stages(policy, prelude, config.max_steps))[-1]
         evaluation = env.evaluate()
         truth = {'success': bool(evaluation.success),
                  'instruction_followed': bool(evaluation.instruction_followed),
                  'moved_distractors': list(evaluation.moved_distractors)}
-        _finish_episode(writer, path, evaluation.success, 'simulator')
+        _finish_episode(environment.writer, path, evaluation.success, 'simulator')
     finally:
-        _close_episode(policy, prelude, writer)
-    final = {view: np.array(image) for view, image in observation.images.items()}
-    result = EpisodeResult(first, final, steps - policy_start, time.perf_counter() - started,
-                           path, {'instruction': task_instruction, 'calibration': calibration,
-                                  'start': start, 'policy_start_step': policy_start})
+        _close_episode(policy, prelude, environment.writer)
+    final = copy_views(environment.observation.images)
+    result = EpisodeResult(environment.first_images, final, environment.steps - policy_start,
+                           time.perf_counter() - started, path,
+                           {'instruction': environment.task_instruction,
+                            'calibration': environment.calibration,
+                            'start': environment.start, 'policy_start_step': policy_start})
     return result, truth
 
 
@@ -357,66 +292,21 @@ def run_imagined_episode(engine: ImaginationEngine, loaded: LoadedModel,
     The result's ``extra['policy_start_step']`` is the step the policy took over at.
     """
     started = time.perf_counter()
-    state = engine.reset(start, seed=trial.seed)
-    told = start.instruction if instruction is None else instruction
+    environment = ImaginedEnvironment(
+        engine, imagination, start, trial.seed, calibration, instruction, _recording(
+            path, trial, 'imagined', loaded.name, loaded.checkpoint_hash, extra))
     policy = make_policy(trial.policy, trial.seed)
-    policy.reset(told)
-    images = {view: engine.image[index] for index, view in enumerate(VIEWS)}
-    writer = None
-    twin = None
-    if path is not None:
-        metadata = _episode_metadata(trial, 'imagined', loaded.name, loaded.checkpoint_hash,
-                                     told, extra)
-        writer = EpisodeWriter(path.with_name(path.name + '.partial'), metadata,
-                               overwrite=True)
-        topics = T.resolve_topics('droid', {})
-        twin = ImaginedStepWriter(writer, topics, imagination.robot_description(),
-                                  imagination.chunk_steps)
-        writer.register_default_topics([T.ACTION, T.INSTRUCTION])
-        writer.write(T.INSTRUCTION, msg.string(told), 0)
-        twin.last_finger = float(gripper_to_finger(state.gripper_position))
-        twin.step(engine.image, state.joint_position, np.zeros(ARM_DOF), twin.last_finger, 0.0,
-                  state.pose, 0)
-    chunk_steps = engine.chunk_config.chunk_steps
-    joints, gripper = state.joint_position, state.gripper_position
-    steps = 0
-
-    def drive(actor: Policy, budget: int) -> None:
-        """Imagine ``actor``'s actions for up to ``budget`` steps from the current state."""
-        nonlocal images, joints, gripper, steps
-        end = steps + budget
-        while steps < end and not _policy_done(actor):
-            actions = _next_actions(actor, _observation(
-                images, joints, gripper, told, steps, calibration), end - steps)
-            for begin in range(0, len(actions), chunk_steps):
-                piece = actions[begin:begin + chunk_steps]
-                if writer is not None:
-                    for offset, action in enumerate(piece):
-                        writer.write(T.ACTION, msg.float_array(action),
-                                     step_time_ns(0, steps + offset))
-                prediction = engine.step(piece[:, :ARM_DOF], piece[:, ARM_DOF])
-                if twin is not None:
-                    twin.chunk(prediction, 0)
-                steps += prediction.num_steps
-                images = {view: prediction.images[-1, index]
-                          for index, view in enumerate(VIEWS)}
-                joints = prediction.joint_position[-1]
-                gripper = float(prediction.gripper_position[-1])
-
-    first = {view: np.array(image) for view, image in images.items()}
     try:
-        if prelude is not None:
-            prelude.policy.reset(told)
-            drive(prelude.policy, prelude.steps)
-        policy_start = steps
-        drive(policy, config.max_steps)
-        verdict = judge(first, images, calibration, start.instruction)
-        _finish_episode(writer, path, verdict.success, 'image_judge')
+        policy_start = run_episode(environment, _stages(policy, prelude, config.max_steps))[-1]
+        verdict = judge(environment.first_images, environment.images, calibration,
+                        start.instruction)
+        _finish_episode(environment.writer, path, verdict.success, 'image_judge')
     finally:
-        _close_episode(policy, prelude, writer)
-    final = {view: np.array(image) for view, image in images.items()}
-    return EpisodeResult(first, final, steps - policy_start, time.perf_counter() - started,
-                         path, {'policy_start_step': policy_start}), verdict
+        _close_episode(policy, prelude, environment.writer)
+    final = copy_views(environment.images)
+    return EpisodeResult(environment.first_images, final, environment.steps - policy_start,
+                         time.perf_counter() - started, path,
+                         {'policy_start_step': policy_start}), verdict
 
 
 def open_world_model(imagination: ImaginationSettings, log: Callable[[str], None]
