@@ -18,7 +18,9 @@ run resumes after its last whole rollout); a rollout that raises goes to
 ``errors.jsonl`` and is skipped. :func:`export_rollouts` then writes the kept rollouts
 (or, for a control, all of them) as a LeRobot v2.1 dataset with openpi's DROID keys, the
 policy's part of each episode only (the arm's prelude cut), the task text being what the
-policy was told. No rclpy.
+policy was told. Each rollout is one episode of the runner (``policies/runtime.py``: the
+prelude and the policy as its two stages), in the world model or the simulator, through
+``evaluation.policy_eval``'s ``run_imagined_episode`` and ``run_sim_episode``. No rclpy.
 """
 
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -33,9 +35,10 @@ from tqdm import tqdm
 from ctrl_world_ros.bag.errors import BagError
 from ctrl_world_ros.bag.topics import resolve_topics
 from ctrl_world_ros.data.lerobot_writer import LeRobotWriter
+from ctrl_world_ros.evaluation.environments import scene_start
 from ctrl_world_ros.evaluation.policy_eval import (
     Judge, Judgement, open_world_model, PolicyEvalConfig, Prelude, run_imagined_episode,
-    run_sim_episode, scene_start, Trial)
+    run_sim_episode, Trial)
 from ctrl_world_ros.evaluation.policy_report import human_label
 from ctrl_world_ros.evaluation.ranking import wilson_interval
 from ctrl_world_ros.evaluation.records import read_records, run_batch, write_settings
