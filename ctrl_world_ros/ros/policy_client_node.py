@@ -16,13 +16,16 @@ them to the robot:
   ``Float64MultiArray`` [8] per 15 Hz tick of the node clock (``use_sim_time`` picks sim or
   wall time), inferring a new chunk from the latest observation when the last one is used.
 
-The same node drives the simulator node, the world-model node or a real robot driver,
-switched by topic (and service) remapping only. Its state is published as JSON on
-``~/status`` (latched). Everything the episode does runs in one worker thread; the
-executor only delivers messages. SIGINT / SIGTERM end the node within about
-:data:`ctrl_world_ros.ros.robot_interface.SHUTDOWN_WAIT_S` plus the exit: the worker stops
-at its next check, and a worker still inside the policy after that wait is left behind
-(the process ends with :func:`ctrl_world_ros.ros.robot_interface.exit_process`). See
+Both modes are the episode runner's loop (``policies/runtime.py``) over the robot on the
+ROS graph as its environment (``_ChunkRobot``; ``_StreamRobot`` paces each chunk to the
+clock), the policy as its agent. The same node drives the simulator node, the
+world-model node or a real robot driver, switched by topic (and service) remapping only.
+Its state is published as JSON on ``~/status`` (latched). Everything the episode does
+runs in one worker thread; the executor only delivers messages. SIGINT / SIGTERM end the
+node within about :data:`ctrl_world_ros.ros.robot_interface.SHUTDOWN_WAIT_S` plus the
+exit: the worker stops at its next check, and a worker still inside the policy after that
+wait is left behind (the process ends with
+:func:`ctrl_world_ros.ros.robot_interface.exit_process`). See
 ``msg_docs/policy_client_node.md``.
 """
 
@@ -53,6 +56,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from ctrl_world_ros.policies.base import check_action_chunk, Policy, PolicyObservation
 from ctrl_world_ros.policies.registry import make_policy
+from ctrl_world_ros.policies.runtime import Agent, Environment, run_episode, Stage
 from ctrl_world_ros.robot.actions import ARM_DOF, CONTROL_HZ, NS_PER_S
 from ctrl_world_ros.robot.description import finger_to_gripper, RobotDescription
 from ctrl_world_ros.ros import conversions
@@ -342,11 +346,10 @@ class PolicyClientNode(Node):
     def _run(self) -> None:
         ok = False
         try:
-            observation = self._begin_episode()
-            if self.config.mode == 'chunk':
-                self._run_chunks(observation)
-            else:
-                self._run_stream()
+            config = self.config
+            robot = _ChunkRobot(self) if config.mode == 'chunk' else _StreamRobot(self)
+            run_episode(robot, [Stage(_NodeAgent(self, robot), config.max_steps or None)],
+                        horizon=config.open_loop_horizon or None, started=self._started)
             ok = True
             steps = self.status()['steps']
             self._update_status(state='done', detail=f'episode done after {steps} steps')
@@ -396,7 +399,7 @@ class PolicyClientNode(Node):
                 self._condition.wait(timeout=min(left, POLL_S))
 
     def _begin_episode(self) -> SyncedObservation:
-        """Wait for the robot, reset it, return its first observation, reset the policy."""
+        """Wait for the robot, reset it, return its first observation (and set the instruction)."""
         config = self.config
         command_topic = self._command_pub.topic_name
         self._update_status(detail=f'waiting for a subscriber of {command_topic} and the '
@@ -426,20 +429,24 @@ class PolicyClientNode(Node):
             "reset_robot true (and reset_service the robot's)" if self._reset_client is None
             else 'do the robot and the cameras stamp their messages alike (sync_tolerance_s)?')
         self._episode_start_ns = observation.stamp_ns
-        instruction = self._episode_instruction(instructions_seen)
-        self._instruction = instruction
+        self._instruction = self._episode_instruction(instructions_seen)
+        return observation
+
+    def _reset_policy(self, instruction: str) -> None:
         try:
             self._policy.reset(instruction)
         except Exception as error:
             raise EpisodeError(f'the policy failed to reset: {type(error).__name__}: '
                                f'{error}') from None
+
+    def _started(self, instruction: str) -> None:
+        """Report the episode running (the robot and the policy are reset)."""
+        start_s = self._episode_start_ns / NS_PER_S
         self._update_status(state='running', detail='running', instruction=instruction,
-                            episode_start_s=observation.stamp_ns / NS_PER_S,
-                            sim_time_s=observation.stamp_ns / NS_PER_S)
+                            episode_start_s=start_s, sim_time_s=start_s)
         self.get_logger().info(
-            f'episode started at {observation.stamp_ns / NS_PER_S:.6f} s'
+            f'episode started at {start_s:.6f} s'
             + (f' (instruction {instruction!r})' if instruction else ' (no instruction)'))
-        return observation
 
     def _publish_instruction(self) -> None:
         publisher = self._instruction_pub
@@ -506,62 +513,29 @@ class PolicyClientNode(Node):
                                  gripper_position=gripper, instruction=self._instruction,
                                  step=step, calibration=self._calibration)
 
-    def _infer(self, synced: SyncedObservation, step: int) -> np.ndarray:
-        """Return the policy's next actions [N, 8] for the observation of ``step``."""
-        observation = self._observation(synced, step)
+    def _infer(self, observation: PolicyObservation, stamp_ns: int) -> np.ndarray:
+        """Return the policy's next actions [N, 8] for an observation stamped ``stamp_ns``."""
         started = time.monotonic()
         try:
             actions = check_action_chunk(self._policy.infer(observation),
                                          f'policy {self._policy_label}')
         except Exception as error:
-            raise EpisodeError(f'the policy {self._policy_label} failed at step {step}: '
-                               f'{type(error).__name__}: {error}\n'
+            raise EpisodeError(f'the policy {self._policy_label} failed at step '
+                               f'{observation.step}: {type(error).__name__}: {error}\n'
                                f'{traceback.format_exc()}') from None
         elapsed = time.monotonic() - started
         self._inference_s += elapsed
         count = self.status()['inferences'] + 1
         self._update_status(inferences=count, last_inference_ms=round(elapsed * 1e3, 3),
                             mean_inference_ms=round(self._inference_s / count * 1e3, 3),
-                            sim_time_s=synced.stamp_ns / NS_PER_S)
-        horizon = self.config.open_loop_horizon
-        return actions[:horizon] if horizon else actions
-
-    def _budget(self, steps: int) -> Optional[int]:
-        """Return the steps left of max_steps after ``steps`` (None: unlimited)."""
-        limit = self.config.max_steps
-        return None if not limit else max(limit - steps, 0)
+                            sim_time_s=stamp_ns / NS_PER_S)
+        return actions
 
     def _step_of(self, stamp_ns: int) -> int:
         return int(round((stamp_ns - self._episode_start_ns) / STEP_NS))
 
     def _step_time_ns(self, step: int) -> int:
         return self._episode_start_ns + int(round(step * STEP_NS))
-
-    # chunk mode
-
-    def _run_chunks(self, synced: SyncedObservation) -> None:
-        margin = int(round(self.config.sync_tolerance_s * NS_PER_S))
-        while True:
-            self._check_stop()
-            step = self._step_of(synced.stamp_ns)
-            left = self._budget(step)
-            if left == 0:
-                return
-            actions = self._infer(synced, step)
-            if left is not None:
-                actions = actions[:left]
-            self._send_chunk(actions)
-            target = step + len(actions)
-            expected = self._step_time_ns(target)
-            self._update_status(detail=f'waiting for the observation of step {target}')
-            synced = self._wait(
-                lambda: self._sync.latest(expected - margin),
-                f'the observation of step {target} (stamped {expected / NS_PER_S:.6f} s, '
-                f'after the chunk of {len(actions)} actions sent at step {step})',
-                'did the robot refuse the chunk (see its log: chunk_steps, '
-                "max_episode_steps)? chunk_points must not exceed the robot's chunk_steps")
-            self._update_status(steps=self._step_of(synced.stamp_ns), detail='running',
-                                sim_time_s=synced.stamp_ns / NS_PER_S)
 
     def _send_chunk(self, actions: np.ndarray) -> None:
         size = self.config.chunk_points
@@ -580,44 +554,9 @@ class PolicyClientNode(Node):
             self._command_pub.publish(message)
         self._gripper_command = float(actions[-1, ARM_DOF])
 
-    # stream mode
-
-    def _run_stream(self) -> None:
-        clock = self.get_clock()
-        period_ns = int(round(STEP_NS))
-        start = clock.now()
-        tick = 0
-        pending: Deque[np.ndarray] = deque()
-        sent = 0
-        late = 0
-        while True:
-            self._check_stop()
-            if self._budget(sent) == 0:
-                return
-            if tick:
-                target = Time(nanoseconds=start.nanoseconds + tick * period_ns,
-                              clock_type=clock.clock_type)
-                try:
-                    clock.sleep_until(target, self.context)
-                except NotInitializedException:
-                    raise _Stopped() from None
-                self._check_stop()
-            if not pending:
-                with self._condition:
-                    synced = self._sync.latest()
-                if synced is None:
-                    raise EpisodeError('no complete observation to infer from (the joint '
-                                       'states and images stopped matching)')
-                pending.extend(self._infer(synced, sent))
-            action = pending.popleft()
-            self._command_pub.publish(Float64MultiArray(data=[float(v) for v in action]))
-            self._gripper_command = float(action[ARM_DOF])
-            sent += 1
-            now = clock.now().nanoseconds - start.nanoseconds
-            next_tick = max(tick + 1, now // period_ns + 1)
-            late += next_tick - tick - 1
-            tick = next_tick
-            self._update_status(steps=sent, late_ticks=late)
+    def _send_action(self, action: np.ndarray) -> None:
+        self._command_pub.publish(Float64MultiArray(data=[float(v) for v in action]))
+        self._gripper_command = float(action[ARM_DOF])
 
     # shutdown
 
@@ -644,6 +583,152 @@ class PolicyClientNode(Node):
                                 f'{type(error).__name__}: {error}')
         self._throttle.flush(force=True)
         super().destroy_node()
+
+
+class _NodeAgent(Agent):
+    """The node's policy as the runner's agent, its timing reported on ~/status.
+
+    A failure of the policy stops the episode (EpisodeError); its actions are checked and
+    passed on as it gives them.
+    """
+
+    def __init__(self, node: PolicyClientNode, robot: '_RobotEnvironment'):
+        self._node = node
+        self._robot = robot
+
+    def reset(self, instruction: str) -> None:
+        """Reset the policy (EpisodeError if it fails)."""
+        self._node._reset_policy(instruction)
+
+    def act(self, observation: PolicyObservation) -> np.ndarray:
+        """Return the policy's actions [N, 8] (EpisodeError if it fails)."""
+        return self._node._infer(observation, self._robot.observed_ns)
+
+
+class _RobotEnvironment(Environment):
+    """The robot on the ROS graph as the runner's environment (the worker thread only).
+
+    Its reset waits for the robot, calls its reset service and waits for the first
+    observation; every wait ends with EpisodeError after timeout_s, or _Stopped.
+    """
+
+    def __init__(self, node: PolicyClientNode):
+        self._node = node
+        self.observed_ns = 0
+        """Stamp of the latest observation given to the policy, ns."""
+
+    def reset(self) -> str:
+        """Start the episode on the robot; return its instruction."""
+        self._synced = self._node._begin_episode()
+        return self._node._instruction
+
+    def _observe(self, synced: SyncedObservation, step: int) -> PolicyObservation:
+        self.observed_ns = synced.stamp_ns
+        return self._node._observation(synced, step)
+
+
+class _ChunkRobot(_RobotEnvironment):
+    """``mode: chunk``: each chunk is sent at once, as one ``JointTrajectory``.
+
+    The robot's observation of the chunk's last step (stamped at the expected sim time)
+    ends it; a step is a stamp's offset from the episode's start.
+    """
+
+    @property
+    def steps(self) -> int:
+        """Return the step of the latest observation (_Stopped once the node stops)."""
+        self._node._check_stop()
+        return self._node._step_of(self._synced.stamp_ns)
+
+    def observe(self) -> PolicyObservation:
+        """Return the latest observation (the one that ended the last chunk)."""
+        return self._observe(self._synced, self._node._step_of(self._synced.stamp_ns))
+
+    def apply(self, actions: np.ndarray) -> None:
+        """Send the chunk; wait for the robot's observation of its last step."""
+        node = self._node
+        step = node._step_of(self._synced.stamp_ns)
+        node._send_chunk(actions)
+        target = step + len(actions)
+        expected = node._step_time_ns(target)
+        margin = int(round(node.config.sync_tolerance_s * NS_PER_S))
+        node._update_status(detail=f'waiting for the observation of step {target}')
+        self._synced = node._wait(
+            lambda: node._sync.latest(expected - margin),
+            f'the observation of step {target} (stamped {expected / NS_PER_S:.6f} s, '
+            f'after the chunk of {len(actions)} actions sent at step {step})',
+            'did the robot refuse the chunk (see its log: chunk_steps, '
+            "max_episode_steps)? chunk_points must not exceed the robot's chunk_steps")
+        node._update_status(steps=node._step_of(self._synced.stamp_ns), detail='running',
+                            sim_time_s=self._synced.stamp_ns / NS_PER_S)
+
+
+class _StreamRobot(_RobotEnvironment):
+    """``mode: stream``: the chunk mode's loop with each chunk paced to the node clock.
+
+    One action per 15 Hz tick of the node clock (``use_sim_time``: sim or wall time),
+    the ticks counted from the first step; a step is an action sent. The next chunk is
+    inferred at the tick after the last action of a chunk, from the latest observation.
+    Ticks missed (the policy or the graph too slow) are skipped and counted as late.
+    """
+
+    def reset(self) -> str:
+        """Start the episode; the ticks start at the first step."""
+        instruction = super().reset()
+        self._clock = self._node.get_clock()
+        self._period_ns = int(round(STEP_NS))
+        self._start: Optional[Time] = None
+        self._tick = 0
+        self._sent = 0
+        self._late = 0
+        return instruction
+
+    @property
+    def steps(self) -> int:
+        """Return the actions sent (_Stopped once the node stops)."""
+        self._node._check_stop()
+        if self._start is None:
+            self._start = self._clock.now()
+        return self._sent
+
+    def _wait_for_tick(self) -> None:
+        """Sleep until the current tick (the first is now)."""
+        if not self._tick:
+            return
+        clock = self._clock
+        target = Time(nanoseconds=self._start.nanoseconds + self._tick * self._period_ns,
+                      clock_type=clock.clock_type)
+        try:
+            clock.sleep_until(target, self._node.context)
+        except NotInitializedException:
+            raise _Stopped() from None
+        self._node._check_stop()
+
+    def observe(self) -> PolicyObservation:
+        """Wait for the tick; return the latest complete observation."""
+        self._wait_for_tick()
+        node = self._node
+        with node._condition:
+            synced = node._sync.latest()
+        if synced is None:
+            raise EpisodeError('no complete observation to infer from (the joint '
+                               'states and images stopped matching)')
+        return self._observe(synced, self._sent)
+
+    def apply(self, actions: np.ndarray) -> None:
+        """Send the actions one per tick."""
+        node = self._node
+        for index, action in enumerate(actions):
+            if index:
+                node._check_stop()
+                self._wait_for_tick()
+            node._send_action(action)
+            self._sent += 1
+            now = self._clock.now().nanoseconds - self._start.nanoseconds
+            next_tick = max(self._tick + 1, now // self._period_ns + 1)
+            self._late += next_tick - self._tick - 1
+            self._tick = next_tick
+            node._update_status(steps=self._sent, late_ticks=self._late)
 
 
 def main(args: Optional[Sequence[str]] = None, policy: Optional[Policy] = None) -> NoReturn:
