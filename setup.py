@@ -10,7 +10,7 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*']),
-    package_data={package_name: ['robot/urdf/*.urdf', 'robot/assets/*', 'sim/assets/*',
+    package_data={package_name: ['robot/urdf/*.urdf', 'robot/assets/*',
                                  'model/assets/*.mcap', 'model/assets/*/*']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),

@@ -22,10 +22,10 @@ from scipy.spatial.transform import Rotation
 import torch
 
 from ctrl_world_ros.robot.actions import normalize_joint_velocity
+from ctrl_world_ros.robot.arm_tracking import load_tracking_calibration, TrackingParams
 from ctrl_world_ros.robot.description import (
     ARM_DOF, DROID_CONTROL_HZ, DROID_RESET_POSE, RobotDescription, TCP_OFFSET)
 from ctrl_world_ros.robot.validation import PositiveFields
-from ctrl_world_ros.sim.tracking import load_tracking_calibration, TrackingParams
 
 DOWN = np.diag([1.0, -1.0, -1.0])
 """TCP orientation [3, 3] pointing the fingers straight down at hand yaw 0."""

@@ -37,11 +37,11 @@ from scipy.optimize import minimize
 
 from ctrl_world_ros.data.droid_annotation import DroidEpisode, load_droid_episode
 from ctrl_world_ros.robot.actions import MAX_JOINT_DELTA_RAD, normalize_joint_velocity
+from ctrl_world_ros.robot.arm_tracking import (
+    CALIBRATION_FORMAT, rollout_reference, simulate_reference, TrackingParams)
 from ctrl_world_ros.robot.description import DROID_CONTROL_HZ, RobotDescription
 from ctrl_world_ros.sim.controller import ArmController
 from ctrl_world_ros.sim.scene import compile_scene
-from ctrl_world_ros.sim.tracking import (
-    CALIBRATION_FORMAT, rollout_reference, simulate_reference, TrackingParams)
 from ctrl_world_ros.sim.vocabulary import FLOOR_Z, SceneSpec
 
 ANCHORS = ('history', 'rest')

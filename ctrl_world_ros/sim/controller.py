@@ -1,7 +1,7 @@
 """The calibrated low-level tracking of the MuJoCo arm and gripper.
 
 :class:`ArmController` makes the MuJoCo arm follow the reference model of the real arm's
-joint response (:mod:`ctrl_world_ros.sim.tracking`: DROID's joint-velocity command
+joint response (:mod:`ctrl_world_ros.robot.arm_tracking`: DROID's joint-velocity command
 semantics and the calibrated per-joint model) with computed-torque control
 (``tau = M(q) a + bias``), so in free space the simulated joints equal the reference
 model's, while contacts still act on the arm physically. The gripper position command is
@@ -15,12 +15,12 @@ import mujoco
 import numpy as np
 
 from ctrl_world_ros.robot.actions import normalize_joint_velocity
+from ctrl_world_ros.robot.arm_tracking import (
+    droid_joint_target, tracking_velocity_update, TrackingParams)
 from ctrl_world_ros.robot.description import (
     ARM_DOF, DROID_CONTROL_HZ, finger_to_gripper, GRIPPER_FINGER_TRAVEL, gripper_to_finger,
     RobotDescription)
 from ctrl_world_ros.sim.scene import SceneIndex
-from ctrl_world_ros.sim.tracking import (
-    droid_joint_target, tracking_velocity_update, TrackingParams)
 
 
 def _as_index(indices: Sequence[int]) -> Union[slice, np.ndarray]:

@@ -3,7 +3,7 @@
 ``step(action)`` takes DROID's 8-D action (7 normalised joint velocities + gripper
 position, 0 open .. 1 closed) and advances exactly one 15 Hz control step (1/15 s of
 sim time, ``physics_substeps`` physics steps); the arm follows the command with the
-lag of the real DROID arm (:mod:`ctrl_world_ros.sim.tracking`). Each reset draws an
+lag of the real DROID arm (:mod:`ctrl_world_ros.robot.arm_tracking`). Each reset draws an
 episode of the configured task (object layout, instruction) and the exterior camera
 poses from the episode seed, so episodes are reproducible bit for bit.
 
@@ -20,6 +20,7 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ctrl_world_ros.robot.arm_tracking import load_tracking_calibration
 from ctrl_world_ros.robot.camera import CameraCalibration, RigCalibration
 from ctrl_world_ros.robot.description import (
     ARM_DOF, DROID_CONTROL_HZ, DROID_RESET_POSE, finger_to_gripper, GRIPPER_FINGER_TRAVEL,
@@ -31,7 +32,6 @@ from ctrl_world_ros.sim.controller import ArmController
 from ctrl_world_ros.sim.scene import compile_scene
 from ctrl_world_ros.sim.tasks import (
     check_task_name, make_task, SimState, Task, TaskEpisode, TaskEvaluation)
-from ctrl_world_ros.sim.tracking import load_tracking_calibration
 from ctrl_world_ros.sim.vocabulary import FLOOR_Z, SceneSpec
 
 ACTION_DIM = ARM_DOF + 1

@@ -8,20 +8,20 @@ import numpy as np
 import pytest
 
 from ctrl_world_ros.data.droid_annotation import load_droid_episode
+from ctrl_world_ros.robot.arm_tracking import (
+    CALIBRATION_FORMAT, load_tracking_calibration, simulate_reference, TrackingParams)
 from ctrl_world_ros.robot.description import RobotDescription
 from ctrl_world_ros.sim.calibration import (
     chunk_mae, ChunkSet, estimate_gripper_speed, evaluate, fit_tracking_params,
     hold_prediction, main, make_chunks, model_prediction, naive_prediction,
     simulator_prediction)
-from ctrl_world_ros.sim.tracking import (
-    CALIBRATION_FORMAT, load_tracking_calibration, simulate_reference, TrackingParams)
 
 PANDA = RobotDescription('panda')
 LOWER, UPPER = PANDA.position_lower, PANDA.position_upper
 
 
 def _shipped() -> dict:
-    resource = resources.files('ctrl_world_ros.sim') / 'assets' / 'tracking_calibration.json'
+    resource = resources.files('ctrl_world_ros.robot') / 'assets' / 'tracking_calibration.json'
     return json.loads(resource.read_text(encoding='utf-8'))
 
 

@@ -6,13 +6,13 @@ import mujoco
 import numpy as np
 import pytest
 
+from ctrl_world_ros.robot.arm_tracking import (
+    CALIBRATION_FORMAT, droid_joint_target, load_tracking_calibration, simulate_reference,
+    TrackingParams)
 from ctrl_world_ros.robot.description import (
     DROID_RESET_POSE, GRIPPER_FINGER_TRAVEL, RobotDescription)
 from ctrl_world_ros.sim.controller import ArmController
 from ctrl_world_ros.sim.scene import compile_scene
-from ctrl_world_ros.sim.tracking import (
-    CALIBRATION_FORMAT, droid_joint_target, load_tracking_calibration, simulate_reference,
-    TrackingParams)
 from ctrl_world_ros.sim.vocabulary import FLOOR_Z, SceneSpec
 
 DESCRIPTION = RobotDescription()

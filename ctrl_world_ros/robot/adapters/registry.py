@@ -9,6 +9,7 @@ from ctrl_world_ros.robot.adapters.impedance import ImpedanceAdapter
 from ctrl_world_ros.robot.adapters.mlp import MLPAdapter
 from ctrl_world_ros.robot.adapters.naive import NaiveAdapter
 from ctrl_world_ros.robot.adapters.official import OfficialAdapter
+from ctrl_world_ros.robot.adapters.reference import ReferenceAdapter
 from ctrl_world_ros.robot.adapters.tracking import TrackingAdapter
 
 ASSETS_PACKAGE = 'ctrl_world_ros.robot'
@@ -26,9 +27,11 @@ _LOADERS: Mapping[str, Callable[[str], JointVelocityAdapter]] = {
     'tracking': TrackingAdapter.load,
     'mlp': MLPAdapter.load,
     'official': OfficialAdapter.from_path,
+    'reference': ReferenceAdapter,
 }
 
-ADAPTER_NAMES: Tuple[str, ...] = ('naive', 'impedance', 'tracking', 'mlp', 'official')
+ADAPTER_NAMES: Tuple[str, ...] = ('naive', 'impedance', 'tracking', 'mlp', 'official',
+                                  'reference')
 """Every adapter kind ``load_adapter`` knows."""
 
 
@@ -73,7 +76,9 @@ def _load_shipped(name: str) -> JointVelocityAdapter:
 def load_adapter(spec: str) -> JointVelocityAdapter:
     """Build the adapter of ``spec``.
 
-    ``spec`` is ``naive``, ``impedance[:PATH]``, ``tracking[:PATH]``, ``mlp[:PATH]``
+    ``spec`` is ``naive``, ``reference[:PATH]`` (the reference tracking model, the
+    simulator's arm; PATH a tracking calibration JSON), ``impedance[:PATH]``,
+    ``tracking[:PATH]``, ``mlp[:PATH]``
     or ``official:PATH``; ``impedance``, ``tracking`` and ``mlp`` without a path load
     the parameters shipped in the package (fit on the DROID samples).
 
@@ -88,6 +93,8 @@ def load_adapter(spec: str) -> JointVelocityAdapter:
         if path is not None:
             raise ValueError(f'the naive adapter takes no file, got {spec!r}')
         return NaiveAdapter()
+    if name == 'reference':
+        return ReferenceAdapter(path)  # None: the shipped calibration (the simulator's arm)
     if path is None:
         if name not in SHIPPED_FILES:
             raise ValueError(f'the {name} adapter needs a file: {name}:PATH (e.g. '

@@ -31,7 +31,7 @@ from ctrl_world_ros.robot.description import ARM_DOF, DROID_CONTROL_HZ
 CALIBRATION_FORMAT = 'ctrl_world_ros.sim.tracking_calibration/1'
 """Format tag of the tracking calibration JSON files."""
 
-_ASSET_PACKAGE = 'ctrl_world_ros.sim'
+_ASSET_PACKAGE = 'ctrl_world_ros.robot'
 _ASSET_PATH = ('assets', 'tracking_calibration.json')
 
 
