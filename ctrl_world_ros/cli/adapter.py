@@ -3,9 +3,11 @@
 ``ctrl-world adapter eval --episodes FILE... [--adapter NAME[:PATH]]...`` prints one
 JSON object with the FK check and each adapter's chunk errors; with
 ``--cross-validate`` it runs leave-one-episode-out cross-validation instead (the
-fitted kinds named without a file are refit on each fold's other episodes; ``--refit
-NAME=PATH`` also refits the recipe of an impedance file; ``--out DIR`` also writes one
-JSON file per fold and the summary). ``ctrl-world adapter fit
+fitted kinds named without a file are refit on each fold's other episodes, and so is
+the impedance part of ``blend:PATH``, which is also scored at every blend weight with
+the weight chosen fold by fold on the other folds; ``--refit NAME=PATH`` also refits
+the recipe of an impedance file; ``--out DIR`` also writes one JSON file per fold and
+the summary). ``ctrl-world adapter fit
 --kind {impedance,tracking,mlp} --episodes FILE... --out PATH`` fits one and saves it.
 """
 
@@ -16,12 +18,14 @@ from typing import Dict, Tuple
 
 from ctrl_world_ros.data.droid_annotation import load_droid_episodes
 from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
-from ctrl_world_ros.robot.adapters.crossval import (cross_validate, recipe_fitter,
-                                                    refit_fitters, RefitBudget)
+from ctrl_world_ros.robot.adapters.crossval import (blend_fitter, cross_validate,
+                                                    recipe_fitter, refit_fitters,
+                                                    RefitBudget)
 from ctrl_world_ros.robot.adapters.evaluation import evaluate_adapters
 from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, ImpedanceAdapter,
                                                      ImpedanceConfig, ImpedanceFitConfig)
 from ctrl_world_ros.robot.adapters.mlp import MLPConfig, MLPTrainConfig, train_mlp
+from ctrl_world_ros.robot.adapters.official import OfficialAdapter
 from ctrl_world_ros.robot.adapters.registry import (load_adapter, parse_spec,
                                                     shipped_adapter_names)
 from ctrl_world_ros.robot.adapters.tracking import (fit_tracking_heads,
@@ -44,18 +48,24 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                           help='DROID annotation JSON files (droid_subset layout)')
     evaluate.add_argument('--adapter', action='append', default=None, metavar='NAME[:PATH]',
                           help='an adapter spec: naive, impedance[:PATH], tracking[:PATH], '
-                               'mlp[:PATH], official:PATH; repeat for several (default: '
-                               'naive and every adapter shipped in the package)')
+                               'mlp[:PATH], official:PATH, blend:PATH (PATH the official '
+                               'weights); repeat for several (default: naive and every '
+                               'adapter shipped in the package)')
     evaluate.add_argument('--cross-validate', action='store_true',
                           help='leave-one-episode-out: refit impedance, tracking and mlp '
-                               '(named without a file) on the other episodes of each fold, '
-                               'score every adapter on the held-out one; prints folds, the '
-                               'mean over folds and the pooled error')
+                               '(named without a file) and the impedance part of blend:PATH '
+                               'on the other episodes of each fold, score every adapter on '
+                               'the held-out one; prints folds, the mean over folds, the '
+                               'pooled error and the nested choice of the blend weight')
     evaluate.add_argument('--refit', action='append', default=[], metavar='NAME=PATH',
                           help='with --cross-validate: also refit, as NAME on each fold, the '
                                'structure and fit settings recorded in the impedance file '
                                'PATH (e.g. one written by adapter fit --kind impedance '
                                '--pose-bias); repeat for several')
+    evaluate.add_argument('--nested', action='store_true',
+                          help='with --cross-validate and blend:PATH: each fold chooses the '
+                               'blend weight by an inner leave-one-episode-out on its own '
+                               'training episodes (N (N - 1) / 2 more impedance refits)')
     evaluate.add_argument('--out', default=None, metavar='DIR',
                           help='with --cross-validate: also write fold_KK.json per fold and '
                                'summary.json to DIR')
@@ -140,6 +150,8 @@ def run_eval(args: argparse.Namespace) -> int:
             raise ValueError('--out needs --cross-validate (eval prints its report)')
         if args.refit:
             raise ValueError('--refit needs --cross-validate')
+        if args.nested:
+            raise ValueError('--nested needs --cross-validate')
         adapters = _named_adapters(specs)
         episodes = load_droid_episodes(args.episodes)
         print(json.dumps(evaluate_adapters(episodes, adapters)))
@@ -154,7 +166,9 @@ def _run_cross_validation(args: argparse.Namespace, specs) -> int:
         raise ValueError(f'--cross-validate needs distinct adapter names, got {specs}')
     refit = [name for spec, name in zip(specs, names)
              if parse_spec(spec)[1] is None and name in RefitBudget.REFIT_NAMES]
-    fixed = {name: load_adapter(spec) for spec, name in zip(specs, names) if name not in refit}
+    blends = {name: parse_spec(spec)[1] for spec, name in zip(specs, names) if name == 'blend'}
+    fixed = {name: load_adapter(spec) for spec, name in zip(specs, names)
+             if name not in refit and name not in blends}
     budget = RefitBudget(max_iterations=args.max_iterations, epochs=args.epochs)
     episodes = load_droid_episodes(args.episodes)
     out = Path(args.out) if args.out is not None else None
@@ -167,11 +181,19 @@ def _run_cross_validation(args: argparse.Namespace, specs) -> int:
             path.write_text(json.dumps(fold, indent=1) + '\n', encoding='utf-8')
 
     fitters = refit_fitters(refit, budget)
+    for name, path in blends.items():
+        if path is None:
+            load_adapter(name)  # raises: the blend needs the official weights
+        fitters[name] = blend_fitter(OfficialAdapter.from_path(path),
+                                     refit_fitters(['impedance'], budget)['impedance'])
     for name, recipe in _recipes(args.refit).items():
         if name in fitters or name in fixed:
             raise ValueError(f'--refit name {name!r} is already an adapter of this run')
         fitters[name] = recipe_fitter(recipe, budget)
-    report = cross_validate(episodes, fixed, fitters, on_fold=write_fold)
+    if args.nested and not blends:
+        raise ValueError('--nested chooses the weight of a blend: add --adapter blend:PATH')
+    report = cross_validate(episodes, fixed, fitters, on_fold=write_fold,
+                            nested=list(blends) if args.nested else ())
     if out is not None:
         (out / 'summary.json').write_text(json.dumps(report, indent=1) + '\n',
                                           encoding='utf-8')

@@ -114,6 +114,37 @@ def test_cross_validation_refits_the_recipe_of_a_file(tmp_path):
         assert 'Traceback' not in result.stderr
 
 
+def test_cross_validation_blends_and_nests_the_weight(tmp_path):
+    import torch
+    from ctrl_world_ros.robot.adapters.mlp import JointDeltaMLP
+    from ctrl_world_ros.robot.adapters.official import OFFICIAL_CONFIG
+    episodes = [str(_write_annotation(tmp_path / f'{k}.json', k)) for k in range(3)]
+    official = tmp_path / 'official.pth'  # the official adapter's shape, random weights
+    torch.save(JointDeltaMLP(OFFICIAL_CONFIG, dtype=torch.float32).state_dict(), official)
+    result = ctrl_world('adapter', 'eval', '--cross-validate', '--episodes', *episodes,
+                        '--adapter', 'impedance', '--adapter', f'official:{official}',
+                        '--adapter', f'blend:{official}', '--nested', '--max-iterations', '2')
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert set(report['mean']) == {'impedance', 'official', 'blend'}
+    for fold in report['folds']:
+        scores = fold['adapters']
+        assert scores['blend']['refit'] and not scores['official']['refit']
+        grid = scores['blend']['weight_errors']
+        assert grid[0] == pytest.approx(scores['official']['joint_mae_rad'], rel=1e-6)
+        assert grid[-1] == pytest.approx(scores['impedance']['joint_mae_rad'], rel=1e-12)
+        assert scores['blend']['nested']['joint_mae_rad'] in grid
+    weights = report['blend_weights']
+    assert set(weights['nested']) == set(weights['inner']) == {'blend'}
+    assert len(weights['inner']['blend']['folds']) == 3
+    for args, message in ((['--adapter', 'blend'], 'needs a file'),
+                          (['--adapter', 'naive', '--nested'], 'add --adapter blend:PATH')):
+        result = ctrl_world('adapter', 'eval', '--cross-validate', '--episodes', *episodes,
+                            *args, '--max-iterations', '2')
+        assert result.returncode != 0 and message in result.stderr, (args, result.stderr)
+        assert 'Traceback' not in result.stderr
+
+
 def test_cross_validation_needs_distinct_names_and_out_needs_it(tmp_path):
     episodes = [str(_write_annotation(tmp_path / f'{k}.json', k)) for k in range(2)]
     result = ctrl_world('adapter', 'eval', '--cross-validate', '--episodes', *episodes,

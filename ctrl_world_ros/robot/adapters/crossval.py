@@ -8,7 +8,9 @@ The summary gives, per adapter, the mean over folds of the per-fold errors (each
 weighs the same, so the figure predicts the error on one unseen episode) and the
 pooled error over all held-out chunks. Adapters that model the gripper
 (``predict_gripper``) also get the gripper's per-chunk MAE, beside the baseline
-``command`` (the commanded position taken as the measured one).
+``command`` (the commanded position taken as the measured one). A ``blend``
+(:class:`BlendAdapter`) is also scored at every weight of :data:`WEIGHT_GRID`, and the
+summary gives the nested weight selection (each fold's weight chosen on the others).
 """
 
 from dataclasses import asdict, dataclass, fields, replace
@@ -18,6 +20,8 @@ from typing import (Callable, ClassVar, Dict, List, Mapping, MutableMapping, Opt
 import numpy as np
 
 from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter, RecordedEpisode
+from ctrl_world_ros.robot.adapters.blend import (BlendAdapter, BlendConfig,
+                                                 nested_weight_selection, WEIGHT_GRID)
 from ctrl_world_ros.robot.adapters.chunks import extract_chunks
 from ctrl_world_ros.robot.adapters.evaluation import score_adapter
 from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, gripper_chunks,
@@ -41,7 +45,8 @@ def cross_validate(episodes: Sequence[RecordedEpisode],
                    fixed: Mapping[str, JointVelocityAdapter],
                    fitters: Mapping[str, Fitter],
                    on_fold: Optional[FoldCallback] = None,
-                   fk: Optional[ForwardKinematics] = None) -> Dict[str, object]:
+                   fk: Optional[ForwardKinematics] = None,
+                   nested: Sequence[str] = ()) -> Dict[str, object]:
     """Run leave-one-episode-out cross-validation (module doc).
 
     Args:
@@ -50,6 +55,11 @@ def cross_validate(episodes: Sequence[RecordedEpisode],
         fitters: adapters refit on each fold's training episodes, by name.
         on_fold: called with each fold's report when it is complete.
         fk: forward kinematics for the flange errors.
+        nested: names of blend fitters whose weight each fold chooses by an inner
+            leave-one-episode-out on its own training episodes (each inner fold
+            refits on the episodes but the held-out and the inner one, N (N - 1) / 2
+            refits in all, each shared by the two folds that need it); the fold's
+            score at that weight is ``nested`` in its scores.
 
     Returns:
         ``{'folds': [fold report, ...], 'mean': {name: {'joint_mae_rad',
@@ -57,11 +67,14 @@ def cross_validate(episodes: Sequence[RecordedEpisode],
         'best': name, 'episodes': N, 'chunks': M}``; a fold report is ``{'fold',
         'held_out': {'episode_id', 'path'}, 'train_episodes', 'chunks', 'adapters':
         {name: {'joint_mae_rad', 'ee_position_mae_m', 'refit'}}, 'gripper_mae':
-        {'command': MAE, name: MAE, ...}}``. JSON-ready.
+        {'command': MAE, name: MAE, ...}}``; a blend's scores add ``weight_errors``
+        (the joint MAE at each weight of :data:`WEIGHT_GRID`) and the summary
+        ``blend_weights`` (:func:`summarise`). JSON-ready.
 
     Raises:
-        ValueError: fewer than two episodes, no adapter, a name in both mappings, or
-            an episode too short for one 15-step chunk.
+        ValueError: fewer than two episodes (three with ``nested``), no adapter, a
+            name in both mappings, a ``nested`` name that is not a fitter, or an
+            episode too short for one 15-step chunk.
 
     """
     if len(episodes) < 2:
@@ -71,12 +84,36 @@ def cross_validate(episodes: Sequence[RecordedEpisode],
     both = sorted(set(fixed) & set(fitters))
     if both:
         raise ValueError(f'adapter names both fixed and refit: {both}')
+    unknown = [name for name in nested if name not in fitters]
+    if unknown:
+        raise ValueError(f'nested weight selection needs blend fitters, got {unknown}')
+    if nested and len(episodes) < 3:
+        raise ValueError(f'a nested selection needs >= 3 episodes, got {len(episodes)}')
     fk = fk or ForwardKinematics()
     chunk_sets = [extract_chunks([episode]) for episode in episodes]
     short = [str(e.path) for e, c in zip(episodes, chunk_sets) if len(c) == 0]
     if short:
         raise ValueError(f'episodes too short for a 15-step chunk: {short}')
     folds: List[dict] = []
+    inner_fits: Dict[Tuple[str, frozenset], JointVelocityAdapter] = {}
+
+    def inner_errors(name: str, outer: int) -> List[float]:
+        """Mean inner-fold errors of blend ``name`` at each weight, outer fold ``outer``."""
+        rows = []
+        for inner in range(len(episodes)):
+            if inner == outer:
+                continue
+            key = (name, frozenset((outer, inner)))
+            if key not in inner_fits:
+                inner_fits[key] = fitters[name](
+                    [e for k, e in enumerate(episodes) if k not in key[1]], {})
+            blend = inner_fits[key]
+            if not isinstance(blend, BlendAdapter):
+                raise ValueError(f'nested weight selection needs a blend, {name!r} is '
+                                 f'{type(blend).__name__}')
+            rows.append(blend.weight_errors(chunk_sets[inner]))
+        return [float(x) for x in np.mean(rows, axis=0)]
+
     for index, (held, chunks) in enumerate(zip(episodes, chunk_sets)):
         train = [e for k, e in enumerate(episodes) if k != index]
         scores: Dict[str, dict] = {}
@@ -87,6 +124,14 @@ def cross_validate(episodes: Sequence[RecordedEpisode],
         adapters += [(name, fit(train, cache), True) for name, fit in fitters.items()]
         for name, adapter, refit in adapters:
             scores[name] = {**asdict(score_adapter(adapter, chunks, fk)), 'refit': refit}
+            if isinstance(adapter, BlendAdapter):
+                scores[name]['weight_errors'] = list(adapter.weight_errors(chunks))
+            if name in nested:
+                inner = inner_errors(name, index)
+                best = int(np.argmin(inner))
+                scores[name]['nested'] = {
+                    'weight': WEIGHT_GRID[best], 'inner_weight_errors': inner,
+                    'joint_mae_rad': scores[name]['weight_errors'][best]}
             if hasattr(adapter, 'predict_gripper'):
                 predicted = adapter.predict_gripper(g0, commands)
                 gripper[name] = float(np.mean(np.abs(predicted - measured)))
@@ -105,7 +150,16 @@ def cross_validate(episodes: Sequence[RecordedEpisode],
 
 
 def summarise(folds: Sequence[dict]) -> Dict[str, object]:
-    """Return the cross-validation report of fold reports (see :func:`cross_validate`)."""
+    """Return the cross-validation report of fold reports (see :func:`cross_validate`).
+
+    Adapters scored at every blend weight on every fold (``weight_errors``) get
+    ``blend_weights``: ``{'grid': WEIGHT_GRID, 'nested': {name:
+    nested_weight_selection(...)}}`` (with two folds or more: each fold's weight
+    chosen on the other folds' held-out errors, whose refits saw that fold's episode),
+    and with a fully nested selection on every fold (``nested`` scores) ``'inner':
+    {name: {'joint_mae_rad': mean over folds at the inner-chosen weight, 'folds':
+    [{'weight', 'joint_mae_rad'}, ...]}}``.
+    """
     names = list(folds[0]['adapters'])
     weights = np.array([fold['chunks'] for fold in folds], dtype=np.float64)
     mean, pooled = {}, {}
@@ -118,7 +172,7 @@ def summarise(folds: Sequence[dict]) -> Dict[str, object]:
     best = min(names, key=lambda n: mean[n]['joint_mae_rad'])
     gripper = {name: float(np.mean([fold['gripper_mae'][name] for fold in folds]))
                for name in folds[0]['gripper_mae']}
-    return {
+    report = {
         'folds': list(folds),
         'mean': mean,
         'pooled': pooled,
@@ -127,6 +181,22 @@ def summarise(folds: Sequence[dict]) -> Dict[str, object]:
         'episodes': len(folds),
         'chunks': int(weights.sum()),
     }
+    blended = [name for name in names
+               if all('weight_errors' in fold['adapters'][name] for fold in folds)]
+    if blended and len(folds) >= 2:
+        report['blend_weights'] = {'grid': list(WEIGHT_GRID), 'nested': {
+            name: nested_weight_selection([fold['adapters'][name]['weight_errors']
+                                           for fold in folds]) for name in blended}}
+        inner = [name for name in blended
+                 if all('nested' in fold['adapters'][name] for fold in folds)]
+        if inner:
+            report['blend_weights']['inner'] = {name: {
+                'joint_mae_rad': float(np.mean([fold['adapters'][name]['nested'][
+                    'joint_mae_rad'] for fold in folds])),
+                'folds': [{key: fold['adapters'][name]['nested'][key]
+                           for key in ('weight', 'joint_mae_rad')} for fold in folds],
+            } for name in inner}
+    return report
 
 
 @dataclass(frozen=True)
@@ -199,13 +269,28 @@ def recipe_fitter(recipe: ImpedanceAdapter, budget: RefitBudget = RefitBudget())
     return impedance
 
 
+def blend_fitter(official: JointVelocityAdapter, fitted: Fitter,
+                 config: BlendConfig = BlendConfig()) -> Fitter:
+    """Return a fitter that blends each fold's ``fitted`` refit with ``official``.
+
+    ``fitted`` is typically ``refit_fitters(['impedance'])['impedance']``, which shares
+    its fold's fit through the fold cache (an ``impedance`` refit in the same run is
+    fit once per fold).
+    """
+    def blend(train: Sequence[RecordedEpisode], cache: MutableMapping[str, object]):
+        return BlendAdapter(fitted(train, cache), official, config)
+
+    return blend
+
+
 def refit_fitters(names: Sequence[str], budget: RefitBudget = RefitBudget()
                   ) -> Dict[str, Fitter]:
     """Fitters that refit each named kind with the recipe of its shipped file.
 
     ``impedance`` and ``tracking`` refit the shipped structure (no structure
     selection inside the fold; ``impedance`` with the fit settings its file records,
-    regularisation weights included); ``mlp`` trains a residual network on the fold's
+    regularisation weights included; the fit is cached in the fold cache as
+    ``impedance``); ``mlp`` trains a residual network on the fold's
     tracking refit (shared through the fold cache).
 
     Raises:
@@ -222,7 +307,9 @@ def refit_fitters(names: Sequence[str], budget: RefitBudget = RefitBudget()
             {'max_iterations': budget.max_iterations} if budget.max_iterations else {}))
 
         def impedance(train: Sequence[RecordedEpisode], cache: MutableMapping[str, object]):
-            return fit_impedance(train, impedance_structure, impedance_fit)
+            if 'impedance' not in cache:  # shared with a blend of the same fold
+                cache['impedance'] = fit_impedance(train, impedance_structure, impedance_fit)
+            return cache['impedance']
 
         fitters['impedance'] = impedance
     if 'tracking' in names or 'mlp' in names:

@@ -5,6 +5,7 @@ from importlib import resources
 from typing import Callable, Mapping, Optional, Tuple
 
 from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
+from ctrl_world_ros.robot.adapters.blend import BlendAdapter
 from ctrl_world_ros.robot.adapters.impedance import ImpedanceAdapter
 from ctrl_world_ros.robot.adapters.mlp import MLPAdapter
 from ctrl_world_ros.robot.adapters.naive import NaiveAdapter
@@ -22,15 +23,22 @@ SHIPPED_FILES: Mapping[str, str] = {
 }
 """Shipped adapter name -> file name in ``ctrl_world_ros/robot/assets``."""
 
+
+def _load_blend(path: str) -> BlendAdapter:
+    """Blend the shipped impedance adapter with the official weights at ``path``."""
+    return BlendAdapter(_load_shipped('impedance'), OfficialAdapter.from_path(path))
+
+
 _LOADERS: Mapping[str, Callable[[str], JointVelocityAdapter]] = {
     'impedance': ImpedanceAdapter.load,
     'tracking': TrackingAdapter.load,
     'mlp': MLPAdapter.load,
     'official': OfficialAdapter.from_path,
     'reference': ReferenceAdapter,
+    'blend': _load_blend,
 }
 
-ADAPTER_NAMES: Tuple[str, ...] = ('naive', 'impedance', 'tracking', 'mlp', 'official',
+ADAPTER_NAMES: Tuple[str, ...] = ('naive', 'impedance', 'tracking', 'mlp', 'official', 'blend',
                                   'reference')
 """Every adapter kind ``load_adapter`` knows."""
 
@@ -78,13 +86,16 @@ def load_adapter(spec: str) -> JointVelocityAdapter:
 
     ``spec`` is ``naive``, ``reference[:PATH]`` (the reference tracking model, the
     simulator's arm; PATH a tracking calibration JSON), ``impedance[:PATH]``,
-    ``tracking[:PATH]``, ``mlp[:PATH]``
-    or ``official:PATH``; ``impedance``, ``tracking`` and ``mlp`` without a path load
-    the parameters shipped in the package (fit on the DROID samples).
+    ``tracking[:PATH]``, ``mlp[:PATH]``,
+    ``official:PATH`` or ``blend:PATH``; ``impedance``, ``tracking`` and ``mlp`` without
+    a path load the parameters shipped in the package (fit on the DROID samples);
+    ``blend:PATH`` mixes the shipped impedance adapter with the official weights at
+    PATH (``model2_15_9.pth``; :mod:`ctrl_world_ros.robot.adapters.blend`).
 
     Raises:
         ValueError: an unknown name (closest name suggested), ``naive`` with a path,
-            ``official`` without one, or a file that is not a valid adapter.
+            ``official`` or ``blend`` without one, or a file that is not a valid
+            adapter.
         FileNotFoundError: no file at PATH.
 
     """
@@ -97,7 +108,7 @@ def load_adapter(spec: str) -> JointVelocityAdapter:
         return ReferenceAdapter(path)  # None: the shipped calibration (the simulator's arm)
     if path is None:
         if name not in SHIPPED_FILES:
-            raise ValueError(f'the {name} adapter needs a file: {name}:PATH (e.g. '
-                             f'official:.../model2_15_9.pth)')
+            raise ValueError(f'the {name} adapter needs a file: {name}:PATH, PATH the '
+                             f'official weights (e.g. {name}:.../model2_15_9.pth)')
         return _load_shipped(name)
     return _LOADERS[name](path)
