@@ -1,13 +1,16 @@
 """Joint-velocity -> joint-position adapters: how the real DROID arm follows commands.
 
-One interface (:class:`JointVelocityAdapter`), five adapters: ``naive`` (DROID's
+One interface (:class:`JointVelocityAdapter`), six adapters: ``naive`` (DROID's
 target integration), ``impedance`` (a physical model of the arm under DROID's
 impedance control), ``tracking`` (a fitted ARX model of the arm's lag), ``mlp`` (a
-learned network) and ``official`` (the public Ctrl-World weights).
+learned network), ``official`` (the public Ctrl-World weights) and ``blend`` (the
+weighted mean of ``impedance`` and ``official``, the lowest leave-one-episode-out
+error).
 :func:`load_adapter` builds one from a ``NAME`` or ``NAME:PATH`` spec.
 """
 
 from ctrl_world_ros.robot.adapters.base import CHUNK_STEPS, JointVelocityAdapter
+from ctrl_world_ros.robot.adapters.blend import BlendAdapter
 from ctrl_world_ros.robot.adapters.impedance import ImpedanceAdapter
 from ctrl_world_ros.robot.adapters.mlp import MLPAdapter
 from ctrl_world_ros.robot.adapters.naive import NaiveAdapter
@@ -18,6 +21,7 @@ from ctrl_world_ros.robot.adapters.tracking import TrackingAdapter
 
 __all__ = [
     'ADAPTER_NAMES',
+    'BlendAdapter',
     'CHUNK_STEPS',
     'ImpedanceAdapter',
     'JointVelocityAdapter',
