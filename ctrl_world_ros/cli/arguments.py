@@ -3,13 +3,14 @@
 A command group (``improve``, ``evaluate``, ``sim``, ``bag``), the progress switch
 (``--quiet``), the human labels switch (``--no-human-labels``), the simulator's image size
 (``--height`` / ``--width``) and the world model of the imagined episodes (``--model``,
-``--sampler``, ``--device``).
+``--sampler``, ``--device``, ``--adapter``).
 """
 
 import argparse
 from typing import Tuple
 
 from ctrl_world_ros.model.sampler import SAMPLER_PRESETS
+from ctrl_world_ros.rollout.settings import SIMULATOR_ADAPTER
 
 
 def add_command_group(subparsers: argparse._SubParsersAction, name: str, summary: str,
@@ -39,8 +40,12 @@ def add_image_size(parser: argparse.ArgumentParser) -> None:
 
 
 def add_world_model(parser: argparse.ArgumentParser) -> None:
-    """Add ``--model``, ``--sampler`` and ``--device``: the world model that imagines."""
+    """Add ``--model``, ``--sampler``, ``--device`` and ``--adapter``: what imagines."""
     parser.add_argument('--model', default='default', help='world model')
     parser.add_argument('--sampler', default='fast', choices=sorted(SAMPLER_PRESETS),
                         help='sampler preset of the world model')
     parser.add_argument('--device', default='cpu', help='torch device of the world model')
+    parser.add_argument('--adapter', default=SIMULATOR_ADAPTER,
+                        help='joint-velocity adapter of the imagined robot (default: '
+                        f'{SIMULATOR_ADAPTER}: the simulator arm model; e.g. impedance, '
+                        'the fit to DROID)')

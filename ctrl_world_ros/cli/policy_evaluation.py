@@ -85,7 +85,8 @@ def run_policies(args: argparse.Namespace) -> int:
             policies=tuple(args.policies), tasks=tuple(args.tasks), seeds=args.seeds,
             first_seed=args.first_seed, max_steps=args.max_steps, image_height=args.height,
             image_width=args.width, model=args.model, sampler_preset=args.sampler,
-            device=args.device, imagine=not args.no_imagine, record=not args.no_record)
+            device=args.device, adapter=args.adapter, imagine=not args.no_imagine,
+            record=not args.no_record)
         with closing(PolicyEvaluation(config, out, judge_function())) as evaluation:
             ran, failed = evaluation.run(progress=not args.quiet)
         print(f'{ran} trials run, {failed} failed (see {out / "errors.jsonl"})'

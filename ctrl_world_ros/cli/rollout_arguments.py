@@ -52,5 +52,5 @@ def rollout_settings(args: argparse.Namespace) -> dict:
             'arm_fraction': args.arm_fraction, 'arm_offset_rad': args.arm_offset,
             'prelude_steps': args.prelude_steps, 'paraphrases': paraphrase_config(args),
             'image_height': args.height, 'image_width': args.width, 'model': args.model,
-            'sampler_preset': args.sampler, 'device': args.device,
+            'sampler_preset': args.sampler, 'device': args.device, 'adapter': args.adapter,
             'imagination': args.imagine_in}

@@ -40,7 +40,7 @@ from ctrl_world_ros.robot.validation import check_int
 from ctrl_world_ros.rollout.engine import ImaginationEngine
 from ctrl_world_ros.rollout.initial_observation import InitialObservation
 from ctrl_world_ros.rollout.session import build_engine, load_world_model
-from ctrl_world_ros.rollout.settings import ImaginationSettings
+from ctrl_world_ros.rollout.settings import ImaginationSettings, SIMULATOR_ADAPTER
 from ctrl_world_ros.sim.tasks import TASKS
 
 if TYPE_CHECKING:
@@ -69,6 +69,8 @@ class PolicyEvalConfig:
         model: world model (checkpoint folder, 'default', or 'random:NAME').
         sampler_preset: diffusion sampler preset of the world model.
         device: torch device of the world model.
+        adapter: joint-velocity adapter of the imagined episodes (default: the simulator's
+            arm, :data:`~ctrl_world_ros.rollout.settings.SIMULATOR_ADAPTER`).
         imagine: also run each trial in the world model (False: simulator only).
         record: write both episodes to MCAP.
 
@@ -84,6 +86,7 @@ class PolicyEvalConfig:
     model: str = 'default'
     sampler_preset: str = 'fast'
     device: str = 'cpu'
+    adapter: str = SIMULATOR_ADAPTER
     imagine: bool = True
     record: bool = True
 
@@ -107,7 +110,7 @@ class PolicyEvalConfig:
     def imagination(self) -> ImaginationSettings:
         """Return the world-model settings of the imagined episodes (the node's defaults else)."""
         return ImaginationSettings(model=self.model, device=self.device,
-                                   sampler_preset=self.sampler_preset)
+                                   sampler_preset=self.sampler_preset, adapter=self.adapter)
 
     def to_dict(self) -> dict:
         """Return a JSON-ready dict of the fields."""

@@ -170,7 +170,8 @@ class ExperimentConfig(RolloutSettings):
             policies=(policy_spec(policy_folder),), tasks=self.evaluation_tasks,
             seeds=self.eval_seeds, first_seed=first_seed, max_steps=self.max_steps,
             image_height=self.image_height, image_width=self.image_width, model=self.model,
-            sampler_preset=self.sampler_preset, device=self.device, imagine=False,
+            sampler_preset=self.sampler_preset, device=self.device, adapter=self.adapter,
+            imagine=False,
             record=self.record_evaluations)
 
     def to_dict(self) -> dict:
@@ -202,7 +203,7 @@ class ExperimentConfig(RolloutSettings):
                    ('--prelude-steps', self.prelude_steps), ('--height', self.image_height),
                    ('--width', self.image_width), ('--model', self.model),
                    ('--sampler', self.sampler_preset), ('--device', self.device),
-                   ('--imagine-in', self.imagination),
+                   ('--adapter', self.adapter), ('--imagine-in', self.imagination),
                    ('--finetune-steps', self.finetune.steps),
                    ('--finetune-lr', self.finetune.learning_rate),
                    ('--finetune-batch-size', self.finetune.batch_size),

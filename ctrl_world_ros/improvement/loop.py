@@ -53,7 +53,7 @@ from ctrl_world_ros.robot.validation import check_int
 from ctrl_world_ros.rollout.engine import ImaginationEngine
 from ctrl_world_ros.rollout.initial_observation import from_droid_episode, InitialObservation
 from ctrl_world_ros.rollout.session import observation_from_episode
-from ctrl_world_ros.rollout.settings import SetupError
+from ctrl_world_ros.rollout.settings import SetupError, SIMULATOR_ADAPTER
 from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
 from ctrl_world_ros.sim.tasks import check_task_name
 from ctrl_world_ros.training.demonstrations import read_demonstration
@@ -90,6 +90,8 @@ class RolloutSettings:
         model: world model (checkpoint folder, 'default', or 'random:NAME').
         sampler_preset: diffusion sampler preset of the world model.
         device: torch device of the world model.
+        adapter: joint-velocity adapter of the imagined rollouts (default: the simulator's
+            arm, :data:`~ctrl_world_ros.rollout.settings.SIMULATOR_ADAPTER`).
         imagination: 'world_model' (the loop), or 'simulator': the same rollouts run in
             the reference simulator instead, judged the same way (an upper-bound control
             of what a perfect world model would give; it uses simulator data).
@@ -108,6 +110,7 @@ class RolloutSettings:
     model: str = 'default'
     sampler_preset: str = 'fast'
     device: str = 'cpu'
+    adapter: str = SIMULATOR_ADAPTER
     imagination: str = 'world_model'
 
     def rollout_settings(self) -> dict:
@@ -182,7 +185,7 @@ class ImproveConfig(RolloutSettings):
                                 first_seed=self.first_seed, max_steps=self.max_steps,
                                 image_height=self.image_height, image_width=self.image_width,
                                 model=self.model, sampler_preset=self.sampler_preset,
-                                device=self.device)
+                                device=self.device, adapter=self.adapter)
 
     def to_dict(self) -> dict:
         """Return a JSON-ready dict of the fields."""

@@ -61,6 +61,12 @@ def resolve_joint_prefix(robot_model: str, prefix: str) -> str:
     return f'{robot_model}_' if prefix == AUTO_PREFIX else prefix
 
 
+SIMULATOR_ADAPTER = 'reference'
+"""The adapter of imagined simulator scenes (policy evaluation, the improvement loop): the
+reference tracking model, which the simulator's arm follows, so the imagined joints are
+the ones the simulator would report for the same commands."""
+
+
 @dataclass(frozen=True)
 class ImaginationSettings:
     """What builds an imagination session; each field means the node parameter's.

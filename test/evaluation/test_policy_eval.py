@@ -53,6 +53,13 @@ def test_config_refuses_bad_settings():
         'hold|pick_place|7', f'{JOINTS}|pick_place|7']
 
 
+def test_imagined_trials_use_the_simulators_arm_model_unless_told_otherwise():
+    assert _config().imagination().adapter == 'reference'
+    assert _config(adapter='impedance').imagination().adapter == 'impedance'
+    with pytest.raises(ValueError, match='adapter'):
+        _config(adapter=' ').imagination()
+
+
 def test_every_trial_is_recorded_in_both_worlds_and_judged(run_folder):
     records = read_results(run_folder)
     assert [r['key'] for r in records] == [t.key for t in plan_trials(_config())]

@@ -49,6 +49,11 @@ def _config(**changes):
     return ImproveConfig(**{**settings, **changes})
 
 
+def test_the_rollouts_imagine_with_the_chosen_adapter():
+    assert _config().evaluation_config().imagination().adapter == 'reference'
+    assert _config(adapter='tracking').evaluation_config().imagination().adapter == 'tracking'
+
+
 @pytest.fixture(scope='module')
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp('improve')
