@@ -161,18 +161,22 @@ def tracking_velocity_update(q: np.ndarray, qd: np.ndarray, target: np.ndarray,
 def rollout_reference(q0: np.ndarray, qd0: np.ndarray, target0: np.ndarray,
                       velocities: np.ndarray, stiffness: np.ndarray, damping: np.ndarray,
                       friction: np.ndarray, substeps: int, delay_substep: int,
-                      lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+                      lower: np.ndarray, upper: np.ndarray, return_state: bool = False):
     """Roll the reference model out over already-normalised commands (the core loop).
 
     Shapes broadcast per joint: ``q0``, ``qd0``, ``target0`` [B, J] (rad, rad/s, rad),
     ``velocities`` [B, N, J] (normalised, not normalised again), gains and limits [J]
-    (or scalars for J = 1). Returns [B, N, J] joints after each control step, rad.
+    (or scalars for J = 1). Returns [B, N, J] joints after each control step, rad; with
+    ``return_state`` also the joint velocities (rad/s) and the targets in force (rad)
+    then, each [B, N, J]: what a rollout continuing from that step starts from.
     """
     dt = 1.0 / (DROID_CONTROL_HZ * substeps)
     q = np.array(q0, dtype=np.float64)
     qd = np.array(qd0, dtype=np.float64)
     target = np.array(target0, dtype=np.float64)
     out = np.empty(np.shape(velocities), dtype=np.float64)
+    speeds = np.empty_like(out) if return_state else None
+    targets = np.empty_like(out) if return_state else None
     for step in range(out.shape[1]):
         command = MAX_JOINT_DELTA_RAD * velocities[:, step]
         for sub in range(substeps):
@@ -181,12 +185,15 @@ def rollout_reference(q0: np.ndarray, qd0: np.ndarray, target0: np.ndarray,
             qd = tracking_velocity_update(q, qd, target, stiffness, damping, friction, dt)
             q = q + dt * qd
         out[:, step] = q
-    return out
+        if return_state:
+            speeds[:, step] = qd
+            targets[:, step] = target
+    return (out, speeds, targets) if return_state else out
 
 
 def simulate_reference(q0: np.ndarray, qd0: np.ndarray, target0: np.ndarray,
                        velocities: np.ndarray, params: TrackingParams, substeps: int,
-                       lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+                       lower: np.ndarray, upper: np.ndarray, return_state: bool = False):
     """Roll the reference model out over a sequence of DROID commands, batched.
 
     Args:
@@ -200,14 +207,15 @@ def simulate_reference(q0: np.ndarray, qd0: np.ndarray, target0: np.ndarray,
         upper: [7] upper joint limits, rad.
 
     Returns:
-        [B, N, 7] joints after each control step, rad.
+        [B, N, 7] joints after each control step, rad (with ``return_state`` also the
+        velocities and targets then, as :func:`rollout_reference`).
 
     """
     params.check_timestep(1.0 / (DROID_CONTROL_HZ * substeps))
     return rollout_reference(
         q0, qd0, target0, normalize_joint_velocity(velocities), np.asarray(params.stiffness),
         np.asarray(params.damping), np.asarray(params.friction), substeps,
-        params.delay_substep(substeps), lower, upper)
+        params.delay_substep(substeps), lower, upper, return_state)
 
 
 def load_tracking_calibration(path: Optional[Union[str, Path]] = None) -> TrackingParams:

@@ -59,3 +59,18 @@ def test_the_simulated_arm_follows_the_reference_adapter():
     predicted = ReferenceAdapter().predict(q0, COMMANDS)
     # in free space the simulator's computed-torque tracking equals the reference model
     assert np.abs(np.stack(joints) - predicted).max() < 2e-3
+
+
+def test_a_prediction_from_its_own_joints_continues_the_motion():
+    adapter = ReferenceAdapter()
+    q0 = np.asarray(DROID_RESET_POSE, np.float64)
+    whole = adapter.predict(q0, np.concatenate([COMMANDS, COMMANDS[::-1]]))
+    first = adapter.predict(q0, COMMANDS)
+    second = adapter.predict(first[-1], COMMANDS[::-1])  # the arm is moving here
+    np.testing.assert_allclose(np.concatenate([first, second]), whole, atol=1e-12)
+    # part of a chunk: the next one starts from its 10th step, moving
+    part = adapter.predict(first[9], COMMANDS[10:])
+    np.testing.assert_allclose(part, first[10:], atol=1e-12)
+    # from joints it did not predict it starts at rest
+    fresh = ReferenceAdapter().predict(first[-1], COMMANDS[::-1])
+    assert np.abs(fresh - second).max() > 1e-3
