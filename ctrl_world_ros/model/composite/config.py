@@ -17,7 +17,7 @@ ARM_CANDIDATE = 'arm'
 _LEGACY = types.MappingProxyType({
     'use_arm_warp': False, 'inpaint_memory': False, 'grasp_memory': False,
     'hard_mixture': False, 'reference_frame': False, 'generated_logit_offset': 0.0,
-    'remember_generated': True, 'fill_unseen_links': False})
+    'remember_generated': True, 'fill_unseen_links': False, 'geometry_rules': False})
 """Values of fields added later, for config.json files written before them."""
 
 
@@ -79,6 +79,11 @@ class CompositeConfig:
             a published frame that came mostly from the generated candidate too (False:
             those keep what the memory held, so generated texture is not offered back
             as remembered background in later chunks).
+        geometry_rules: where the robot's geometry decides a fixed camera's pixel it takes
+            that candidate alone (:mod:`~ctrl_world_ros.model.composite.rules`: the arm's
+            pixels the arm candidate, the pixels the arm leaves the memory, the carry
+            region while the gripper is closed the carried candidate; sampling and
+            training alike); the network decides the rest.
         pose_low: lower bound of the pose normalisation (xyz m, euler rad, gripper).
         pose_high: upper bound of the pose normalisation.
 
@@ -113,6 +118,7 @@ class CompositeConfig:
     generated_logit_offset: float = -5.0
     remember_generated: bool = True
     fill_unseen_links: bool = False
+    geometry_rules: bool = False
     pose_low: Tuple[float, ...] = (0.2, -0.6, -0.05, -math.pi, -math.pi, -math.pi, 0.0)
     pose_high: Tuple[float, ...] = (0.9, 0.6, 0.8, math.pi, math.pi, math.pi, 1.0)
 
@@ -154,7 +160,7 @@ class CompositeConfig:
             _fail('change_dilation', self.change_dilation, 'an int in [0, 16]')
         for name in ('use_memory', 'use_carried', 'use_masks', 'use_arm_warp',
                      'inpaint_memory', 'grasp_memory', 'hard_mixture', 'reference_frame',
-                     'remember_generated', 'fill_unseen_links'):
+                     'remember_generated', 'fill_unseen_links', 'geometry_rules'):
             if not isinstance(getattr(self, name), bool):
                 _fail(name, getattr(self, name), 'a bool')
         if len(self.pose_low) != 7 or len(self.pose_high) != 7 or not all(
@@ -227,6 +233,7 @@ _REGISTRY: Mapping[str, Callable[[], CompositeConfig]] = types.MappingProxyType(
                                             reference_frame=False),
     'default_no_generated_offset': _ablation('default_no_generated_offset',
                                              generated_logit_offset=0.0),
+    'default_geometry_rules': _ablation('default_geometry_rules', geometry_rules=True),
 })
 
 

@@ -28,7 +28,7 @@ Plain numpy + OpenCV.
 """
 
 from dataclasses import dataclass, replace
-from typing import Optional
+from typing import Optional, Tuple
 
 import cv2
 import numpy as np
@@ -67,6 +67,7 @@ class ChunkGeometry:
         future_link: [F, V, H, W] int16, the link shown at each pixel of a future frame
             (the most distal one covering it; -1: no link, or a camera on the flange).
         reference_link: [V, H, W] int16, the same for the reference frame.
+        on_flange: per view, whether its camera rides on the flange (None: uncalibrated).
 
     """
 
@@ -87,6 +88,7 @@ class ChunkGeometry:
     reference_static_valid: Optional[np.ndarray] = None
     future_link: Optional[np.ndarray] = None
     reference_link: Optional[np.ndarray] = None
+    on_flange: Optional[Tuple[bool, ...]] = None
 
 
 def plane_homography(target: CameraCalibration, current: CameraCalibration,
@@ -236,7 +238,7 @@ class GeometryBuilder:
                                   - renderer.tcp_pixel(current[self._flange], cams_now[view]))
         geometry = ChunkGeometry(arm_current, arm_future, occupied, occupied_future,
                                  carry_future, change, shift, homography, arm_source,
-                                 arm_valid, True)
+                                 arm_valid, True, on_flange=tuple(rig.on_flange))
         if reference is None:
             return geometry
         return self._with_reference(geometry, reference, future, future_bits, rig)

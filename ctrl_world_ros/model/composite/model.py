@@ -42,6 +42,7 @@ from ctrl_world_ros.model.cancellation import check_stop, StopCheck
 from ctrl_world_ros.model.composite.config import CompositeConfig, get_composite_config
 from ctrl_world_ros.model.composite.geometry import ChunkGeometry
 from ctrl_world_ros.model.composite.network import CompositeNetwork
+from ctrl_world_ros.model.composite.rules import forced_candidates
 
 _BLOCKED = -1.0e4
 """Logit of a candidate that is not offered at a pixel."""
@@ -67,6 +68,8 @@ class ChunkInputs:
         features: [B, F, POSE_FEATURES] per-frame pose features.
         arm: [B, F, 3, VH, W] the arm candidate (``None`` without ``use_arm_warp``).
         arm_valid: [B, F, 1, VH, W] where it is offered (``None`` likewise).
+        forced: [B, F, 1, VH, W] int64, the candidate index the geometry gives a pixel, -1
+            where the network decides (``None`` without ``geometry_rules``).
 
     """
 
@@ -83,6 +86,7 @@ class ChunkInputs:
     memory_offered: torch.Tensor
     arm: Optional[torch.Tensor] = None
     arm_valid: Optional[torch.Tensor] = None
+    forced: Optional[torch.Tensor] = None
 
     @property
     def batch(self) -> int:
@@ -270,7 +274,9 @@ class CompositeWorldModel(nn.Module):
         if len(geometry) != current.shape[0]:
             raise ValueError(f'{len(geometry)} geometries for {current.shape[0]} chunks')
         statics, carrieds, arms, valid = [], [], [], np.asarray(memory_valid, bool).copy()
-        arm_valids = []
+        arm_valids, forced = [], []
+        current_pose = np.asarray(current_pose, np.float64)
+        future_poses = np.asarray(future_poses, np.float64)
         memory = np.asarray(memory).copy()
         offered = valid.copy()
         for b, geo in enumerate(geometry):
@@ -287,6 +293,7 @@ class CompositeWorldModel(nn.Module):
                 offered[b] = False
                 arms.append(statics[-1])
                 arm_valids.append(np.zeros_like(geo.arm_valid))
+                forced.append(np.full(geo.change.shape, -1, np.int8))
                 continue
             first = (reference[b] if cfg.reference_frame and reference is not None
                      and geo.reference_source is not None else None)
@@ -308,6 +315,10 @@ class CompositeWorldModel(nn.Module):
                 memory[b] = np.where(valid[b][..., None], memory[b], current[b])
                 memory[b] = _inpaint(memory[b], valid[b])
                 offered[b] = True
+            if cfg.geometry_rules:
+                forced.append(forced_candidates(
+                    geo, arm_valids[-1], offered[b], cfg.candidates, cfg.change_dilation,
+                    current_pose[b, 6], future_poses[b, :, 6], cfg.use_carried))
 
         def tensor(array):
             return torch.from_numpy(np.ascontiguousarray(array)).to(self.device)
@@ -333,7 +344,9 @@ class CompositeWorldModel(nn.Module):
             features=tensor(self.pose_features(current_pose, future_poses)),
             memory_offered=tensor(_stack_masks(offered)),
             arm=tensor(_stack_views(np.stack(arms))) if cfg.use_arm_warp else None,
-            arm_valid=tensor(_stack_masks(np.stack(arm_valids))) if cfg.use_arm_warp else None)
+            arm_valid=tensor(_stack_masks(np.stack(arm_valids))) if cfg.use_arm_warp else None,
+            forced=(tensor(_stack_masks(np.stack(forced))).long() if cfg.geometry_rules
+                    else None))
 
     @staticmethod
     def _from_reference(first: np.ndarray, geo: ChunkGeometry, statics: np.ndarray,
@@ -433,6 +446,11 @@ class CompositeWorldModel(nn.Module):
             columns.append(torch.where(arm_valid > 0.5, logits[:, 4:5], blocked))
             sources.append(self._per_frame(inputs.arm))
         weights = torch.softmax(torch.cat(columns, dim=1), dim=1)
+        if inputs.forced is not None:
+            forced = self._per_frame(inputs.forced)  # [B*F, 1, VH, W]
+            chosen = torch.nn.functional.one_hot(forced.clamp(min=0)[:, 0], len(sources))
+            weights = torch.where(forced >= 0, chosen.movedim(-1, 1).to(weights.dtype),
+                                  weights)
         if hard:
             weights = torch.nn.functional.one_hot(weights.argmax(dim=1), len(sources)).movedim(
                 -1, 1).to(weights.dtype)

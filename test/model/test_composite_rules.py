@@ -1,0 +1,109 @@
+"""The compositing model's geometry rules: pixels whose source the robot's geometry knows."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from ctrl_world_ros.model.composite.config import CompositeConfig, get_composite_config
+from ctrl_world_ros.model.composite.geometry import GeometryBuilder
+from ctrl_world_ros.model.composite.model import CompositeWorldModel, unstack_views
+from ctrl_world_ros.model.composite.rules import forced_candidates, NETWORK
+from ctrl_world_ros.model.shipped import SIM_START
+from ctrl_world_ros.robot.arm_geometry import ArmRenderer
+from ctrl_world_ros.rollout.initial_observation import from_episode_bag
+
+MOVED = np.array([0.25, 0.15, 0.0, -0.2, 0.0, 0.2, 0.0])
+"""A joint offset that moves every link of the arm in both exterior views (rad)."""
+
+
+@pytest.fixture(scope='module')
+def start():
+    """Return the shipped simulator start frame (with its calibration) at the tiny size."""
+    config = get_composite_config('composite_tiny')
+    return from_episode_bag(SIM_START).resized(config.view_height, config.view_width)
+
+
+def _model(**fields) -> CompositeWorldModel:
+    torch.manual_seed(0)
+    return CompositeWorldModel(replace(get_composite_config('composite_tiny'),
+                                       **fields)).eval()
+
+
+def _geometry(start, future_joints, gripper_future=None):
+    config = get_composite_config('composite_tiny')
+    builder = GeometryBuilder(ArmRenderer(), config.view_height, config.view_width, 3)
+    poses = builder.renderer.link_poses(np.stack([start.joint_position, future_joints]))
+    gripper = np.array([start.gripper_position if gripper_future is None
+                        else gripper_future])
+    return builder.build(poses[0], poses[1:], start.gripper_position, gripper,
+                         start.calibration, reference=poses[0])
+
+
+def _forced(model, geometry, gripper_now=0.0, gripper_then=0.0):
+    offered = np.ones(geometry.change.shape[1:], bool)
+    return forced_candidates(geometry, geometry.arm_valid, offered, model.config.candidates,
+                             model.config.change_dilation, gripper_now,
+                             np.array([gripper_then]))
+
+
+def test_arm_pixels_take_the_arm_and_vacated_pixels_the_memory(start):
+    model = _model(geometry_rules=True)
+    geometry = _geometry(start, start.joint_position + MOVED)
+    forced = _forced(model, geometry)
+    names = model.config.candidates
+    arm = (geometry.arm_future[0, :2] > 0.5) & (geometry.change[0, :2] > 0.5)
+    valid = geometry.arm_valid[0, :2] > 0.5
+    assert np.all(forced[0, :2][arm & valid] == names.index('arm'))
+    assert np.all(forced[0, :2][arm & ~valid] == names.index('generated'))
+    left = (geometry.arm_current[:2] > 0.5) & (geometry.arm_future[0, :2] < 0.5) & (
+        geometry.change[0, :2] > 0.5)  # where the arm was, not is
+    assert left.any() and not np.any(forced[0, :2][left] == names.index('static'))
+    assert (forced[0, :2] == names.index('memory')).any()
+    assert np.all(forced[0, 2] == NETWORK)  # the wrist camera: the network's
+    assert np.all(forced[geometry.change <= 0.5] == NETWORK)
+    # an open gripper leaves the carry region to the network
+    assert not np.any(forced[0][geometry.carry_future[0]] == names.index('carried'))
+
+
+def test_a_closed_gripper_carries_what_is_below_the_fingers(start):
+    model = _model(geometry_rules=True)
+    geometry = _geometry(start, start.joint_position + MOVED, gripper_future=1.0)
+    forced = _forced(model, geometry, gripper_now=1.0, gripper_then=1.0)
+    carry = geometry.carry_future[0, :2] & (geometry.change[0, :2] > 0.5)
+    assert carry.any()
+    assert np.all(forced[0, :2][carry] == model.config.candidates.index('carried'))
+
+
+def test_sampled_pixels_are_the_forced_candidates_exactly(start):
+    geometry = _geometry(start, start.joint_position + MOVED)
+    memory = np.full_like(start.images, 200)
+    pose = np.zeros((1, 2, 7))
+    frames = {}
+    for rules in (True, False):
+        model = _model(geometry_rules=rules)
+        inputs = model.prepare(start.images[None], [geometry], memory[None],
+                               np.ones((1,) + start.images.shape[:3], bool), pose[:, 0],
+                               pose[:, 1:], reference=start.images[None])
+        frames[rules] = unstack_views(model.sample(inputs, 2, torch.Generator().manual_seed(0),
+                                                   hard=True)[0], 3)[0]
+        if rules:
+            forced = inputs.forced[0, 0, 0].numpy().reshape(3, *start.images.shape[1:3])
+            arm = unstack_views(inputs.arm[0], 3)[0]
+    names = CompositeConfig().candidates
+    at_memory = forced == names.index('memory')
+    at_arm = forced == names.index('arm')
+    assert at_memory.any() and at_arm.any()
+    assert np.all(frames[True][at_memory] == 200)
+    np.testing.assert_array_equal(frames[True][at_arm], arm[at_arm])
+    assert not np.all(frames[False][at_memory] == 200)  # the random network's own choice
+
+
+def test_old_configs_load_without_the_rules():
+    data = CompositeConfig().to_dict()
+    del data['geometry_rules']
+    assert CompositeConfig.from_dict(data).geometry_rules is False
+    assert get_composite_config('default_geometry_rules').geometry_rules is True
+    with pytest.raises(ValueError, match='geometry_rules'):
+        CompositeConfig(geometry_rules=1)
