@@ -45,7 +45,7 @@ def _forced(model, geometry, gripper_now=0.0, gripper_then=0.0):
     offered = np.ones(geometry.change.shape[1:], bool)
     return forced_candidates(geometry, geometry.arm_valid, offered, model.config.candidates,
                              model.config.change_dilation, gripper_now,
-                             np.array([gripper_then]))
+                             np.array([gripper_then]), hand_link=geometry.hand_link)
 
 
 def test_arm_pixels_take_the_arm_and_vacated_pixels_the_memory(start):
@@ -53,8 +53,11 @@ def test_arm_pixels_take_the_arm_and_vacated_pixels_the_memory(start):
     geometry = _geometry(start, start.joint_position + MOVED)
     forced = _forced(model, geometry)
     names = model.config.candidates
-    arm = (geometry.arm_future[0, :2] > 0.5) & (geometry.change[0, :2] > 0.5)
+    gate = geometry.change[0, :2] > 0.5
+    hand = (geometry.future_link[0, :2] == geometry.hand_link) & gate
+    arm = (geometry.arm_future[0, :2] > 0.5) & gate & ~hand
     valid = geometry.arm_valid[0, :2] > 0.5
+    assert hand.any() and np.all(forced[0, :2][hand] == NETWORK)  # the open hand: network
     assert np.all(forced[0, :2][arm & valid] == names.index('arm'))
     assert np.all(forced[0, :2][arm & ~valid] == names.index('generated'))
     left = (geometry.arm_current[:2] > 0.5) & (geometry.arm_future[0, :2] < 0.5) & (
@@ -71,9 +74,12 @@ def test_a_closed_gripper_carries_what_is_below_the_fingers(start):
     model = _model(geometry_rules=True)
     geometry = _geometry(start, start.joint_position + MOVED, gripper_future=1.0)
     forced = _forced(model, geometry, gripper_now=1.0, gripper_then=1.0)
-    carry = geometry.carry_future[0, :2] & (geometry.change[0, :2] > 0.5)
-    assert carry.any()
-    assert np.all(forced[0, :2][carry] == model.config.candidates.index('carried'))
+    gate = geometry.change[0, :2] > 0.5
+    carry = geometry.carry_future[0, :2] & gate
+    hand = (geometry.future_link[0, :2] == geometry.hand_link) & gate
+    assert carry.any() and hand.any()
+    carried = model.config.candidates.index('carried')
+    assert np.all(forced[0, :2][carry | hand] == carried)  # the hand and what it holds
 
 
 def test_sampled_pixels_are_the_forced_candidates_exactly(start):

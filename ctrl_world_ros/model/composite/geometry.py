@@ -68,6 +68,7 @@ class ChunkGeometry:
             (the most distal one covering it; -1: no link, or a camera on the flange).
         reference_link: [V, H, W] int16, the same for the reference frame.
         on_flange: per view, whether its camera rides on the flange (None: uncalibrated).
+        hand_link: the index of the hand's link in ``future_link`` (None: uncalibrated).
 
     """
 
@@ -89,6 +90,7 @@ class ChunkGeometry:
     future_link: Optional[np.ndarray] = None
     reference_link: Optional[np.ndarray] = None
     on_flange: Optional[Tuple[bool, ...]] = None
+    hand_link: Optional[int] = None
 
 
 def plane_homography(target: CameraCalibration, current: CameraCalibration,
@@ -238,7 +240,8 @@ class GeometryBuilder:
                                   - renderer.tcp_pixel(current[self._flange], cams_now[view]))
         geometry = ChunkGeometry(arm_current, arm_future, occupied, occupied_future,
                                  carry_future, change, shift, homography, arm_source,
-                                 arm_valid, True, on_flange=tuple(rig.on_flange))
+                                 arm_valid, True, on_flange=tuple(rig.on_flange),
+                                 hand_link=self._flange)
         if reference is None:
             return geometry
         return self._with_reference(geometry, reference, future, future_bits, rig)

@@ -318,7 +318,8 @@ class CompositeWorldModel(nn.Module):
             if cfg.geometry_rules:
                 forced.append(forced_candidates(
                     geo, arm_valids[-1], offered[b], cfg.candidates, cfg.change_dilation,
-                    current_pose[b, 6], future_poses[b, :, 6], cfg.use_carried))
+                    current_pose[b, 6], future_poses[b, :, 6], cfg.use_carried,
+                    geo.hand_link))
 
         def tensor(array):
             return torch.from_numpy(np.ascontiguousarray(array)).to(self.device)

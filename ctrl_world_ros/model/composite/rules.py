@@ -11,20 +11,21 @@ imagined arm leaves copies of itself behind.
 Fixed cameras, per future frame:
 
 * the arm's pixels (FK render at the future pose) are the ``arm`` candidate where a frame
-  shows that link, else ``generated``;
+  shows that link, else ``generated`` (the hand's: see below);
 * the pixels the arm leaves (its current render, dilated, outside the future render and
   the carry region) are the background ``memory``;
-* while the gripper is closed now and then, the carry region (below the fingers) is the
-  ``carried`` candidate: what the hand holds moves with it, and what it leaves (its
-  current carry region too) is memory. A grasp that missed carries a patch of table
-  (the same colour as the table it leaves); the release is the network's again.
+* the hand's pixels are the network's while the gripper is open; while it is closed now
+  and then, the hand and the carry region (below the fingers) are the ``carried``
+  candidate: the hand and what it holds move together, and what they leave (the current
+  carry region too) is memory. A grasp that missed carries a patch of table (the same
+  colour as the table it leaves); the release is the network's again.
 
 A camera on the flange moves as a whole: the network decides its pixels.
 
 Plain numpy + OpenCV.
 """
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 import cv2
 import numpy as np
@@ -45,7 +46,8 @@ def _dilate(mask: np.ndarray, pixels: int) -> np.ndarray:
 
 def forced_candidates(geometry, arm_valid: np.ndarray, memory_offered: np.ndarray,
                       candidates: Sequence[str], dilation: int, gripper_current: float,
-                      gripper_future: np.ndarray, carry_rule: bool = True) -> np.ndarray:
+                      gripper_future: np.ndarray, carry_rule: bool = True,
+                      hand_link: Optional[int] = None) -> np.ndarray:
     """Return [F, V, H, W] int8: the candidate index each pixel takes, or :data:`NETWORK`.
 
     Args:
@@ -58,6 +60,10 @@ def forced_candidates(geometry, arm_valid: np.ndarray, memory_offered: np.ndarra
         gripper_future: [F] gripper at the future frames.
         carry_rule: while the gripper is closed (now and then) a fixed camera's carry
             region is the ``carried`` candidate, and what the hand leaves is memory.
+        hand_link: the hand's link index (``ChunkGeometry.future_link``); its pixels are
+            the network's while the gripper is open and ``carried`` while it is closed
+            (the hand and what it holds move together), not the arm candidate, which
+            would show the first frame's empty hand over a held object.
 
     """
     index = {name: i for i, name in enumerate(candidates)}
@@ -73,13 +79,17 @@ def forced_candidates(geometry, arm_valid: np.ndarray, memory_offered: np.ndarra
         for f in range(frames):
             arm = geometry.arm_future[f, view] > 0.5
             carry = geometry.carry_future[f, view]
+            hand = (geometry.future_link[f, view] == hand_link if hand_link is not None
+                    and geometry.future_link is not None else np.zeros_like(arm))
+            holding = carrying and gripper_future[f] >= GRIPPER_CLOSED
             if 'arm' in index:
-                forced[f, view][arm & (arm_valid[f, view] > 0.5)] = index['arm']
-                forced[f, view][arm & (arm_valid[f, view] <= 0.5)] = index['generated']
+                body = arm & ~hand
+                forced[f, view][body & (arm_valid[f, view] > 0.5)] = index['arm']
+                forced[f, view][body & (arm_valid[f, view] <= 0.5)] = index['generated']
             left = leaving
-            if carrying and gripper_future[f] >= GRIPPER_CLOSED:
-                forced[f, view][carry] = index['carried']
-                left = leaving | geometry.occupied[view]  # the hand takes what it holds
+            if holding:  # the hand and what it holds move together
+                forced[f, view][carry | hand] = index['carried']
+                left = leaving | geometry.occupied[view]
             vacated = left & ~_dilate(arm, dilation) & ~carry & memory_offered[view]
             forced[f, view][vacated] = index['memory']
     forced[geometry.change <= 0.5] = NETWORK  # outside the gate: the static candidate anyway
