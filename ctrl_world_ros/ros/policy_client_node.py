@@ -17,9 +17,10 @@ them to the robot:
   wall time), inferring a new chunk from the latest observation when the last one is used.
 
 Both modes are the episode runner's loop (``policies/runtime.py``) over the robot on the
-ROS graph as its environment (``_ChunkRobot``; ``_StreamRobot`` paces each chunk to the
-clock), the policy as its agent. The same node drives the simulator node, the
-world-model node or a real robot driver, switched by topic (and service) remapping only.
+ROS graph as its environment (``ros/policy_client_robot.py``: ``ChunkRobot``;
+``StreamRobot`` paces each chunk to the clock), the policy as its agent. The same node
+drives the simulator node, the world-model node or a real robot driver, switched by topic
+(and service) remapping only.
 Its state is published as JSON on ``~/status`` (latched). Everything the episode does
 runs in one worker thread; the executor only delivers messages. SIGINT / SIGTERM end the
 node within about :data:`ctrl_world_ros.ros.robot_interface.SHUTDOWN_WAIT_S` plus the
@@ -30,55 +31,40 @@ wait is left behind (the process ends with
 """
 
 import json
-import math
 import threading
 import time
 import traceback
-from typing import Any, Callable, Dict, List, NoReturn, Optional, Sequence
+from typing import Any, Callable, Dict, List, NoReturn, Optional, Sequence, Tuple
 
-from builtin_interfaces.msg import Duration as DurationMessage
 import numpy as np
 import rclpy
 from rclpy.duration import Duration
-from rclpy.exceptions import NotInitializedException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
-from rclpy.time import Time
 from sensor_msgs.msg import Image, JointState
-from std_msgs.msg import Float64MultiArray, String
+from std_msgs.msg import String
 from std_srvs.srv import Trigger
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from ctrl_world_ros.policies.base import check_action_chunk, Policy, PolicyObservation
 from ctrl_world_ros.policies.registry import make_policy
-from ctrl_world_ros.policies.runtime import Agent, Environment, run_episode, Stage
-from ctrl_world_ros.robot.actions import ARM_DOF, CONTROL_HZ, NS_PER_S
+from ctrl_world_ros.policies.runtime import Agent, run_episode, Stage
+from ctrl_world_ros.robot.actions import NS_PER_S
 from ctrl_world_ros.robot.description import finger_to_gripper, RobotDescription
 from ctrl_world_ros.ros import conversions
 from ctrl_world_ros.ros.node_config import SetupError
 from ctrl_world_ros.ros.observation_sync import ObservationSync, RobotState, SyncedObservation
 from ctrl_world_ros.ros.policy_client_config import load_calibration_file, PolicyClientConfig
+from ctrl_world_ros.ros.policy_client_robot import (
+    ChunkRobot, EpisodeError, POLL_S, RobotEnvironment, RobotLink, Stopped, StreamRobot)
 from ctrl_world_ros.ros.robot_interface import (
     declare_config, exit_process, latched_qos, print_to_stderr, run_guarded, SHUTDOWN_WAIT_S,
     spin_until_shutdown, start_node, WarningThrottle)
 
 NODE_NAME = 'policy_client_node'
-STEP_NS = NS_PER_S / CONTROL_HZ
-"""One control step, ns (not an integer: step k is at start + round(k * STEP_NS))."""
-POLL_S = 0.05
-"""Wall-clock period of the checks while waiting for the robot's graph."""
 _START_PATTERN = 'started at sim time '
 """What the robot nodes' reset response says before the new episode's start time (s)."""
-
-
-class EpisodeError(RuntimeError):
-    """The episode cannot go on: the robot did not answer, or the policy failed."""
-
-
-class _Stopped(Exception):
-    """The node is shutting down."""
 
 
 class PolicyClientNode(Node):
@@ -152,11 +138,7 @@ class PolicyClientNode(Node):
             'max_steps': config.max_steps, 'inferences': 0, 'last_inference_ms': None,
             'mean_inference_ms': None, 'episode_start_s': None, 'sim_time_s': None,
             'late_ticks': 0, 'error': None}
-        self._inference_s = 0.0
-        self._instruction = ''
-        self._gripper_command = 0.0
-        self._gripper_warned = False
-        self._create_interface()
+        self._create_interface(description)
         self.get_logger().info(
             f'policy {self._policy_label}, mode {config.mode}, views {list(config.views)}'
             + (f', calibrated views {sorted(self._calibration)}' if self._calibration else '')
@@ -164,7 +146,7 @@ class PolicyClientNode(Node):
             f'{self.get_parameter("use_sim_time").value}')
         self._publish_status()
 
-    def _create_interface(self) -> None:
+    def _create_interface(self, description: RobotDescription) -> None:
         config = self.config
         topics = config.topics()
         self._status_pub = self.create_publisher(String, topics.status, latched_qos())
@@ -188,15 +170,9 @@ class PolicyClientNode(Node):
         elif config.publish_instruction:
             self._instruction_pub = self.create_publisher(String, topics.instruction,
                                                           latched_qos())
-        commands = QoSProfile(history=HistoryPolicy.KEEP_ALL,
-                              reliability=ReliabilityPolicy.RELIABLE,
-                              durability=DurabilityPolicy.VOLATILE)
-        if config.mode == 'chunk':
-            self._command_pub = self.create_publisher(JointTrajectory, topics.action_chunk,
-                                                      commands)
-        else:
-            self._command_pub = self.create_publisher(Float64MultiArray, topics.action,
-                                                      commands)
+        self._link = RobotLink(self, config, self._condition, self._sync, self._stop,
+                               self._update_status, self._begin_episode, description,
+                               self._calibration)  # creates the command publisher
         self._reset_client = None
         if config.reset_robot:
             self._reset_client = self.create_client(Trigger, config.reset_service)
@@ -275,15 +251,17 @@ class PolicyClientNode(Node):
         ok = False
         try:
             config = self.config
-            robot = _ChunkRobot(self) if config.mode == 'chunk' else _StreamRobot(self)
-            run_episode(robot, [Stage(_NodeAgent(self, robot), config.max_steps or None)],
+            link = self._link
+            robot = ChunkRobot(link) if config.mode == 'chunk' else StreamRobot(link)
+            agent = _NodeAgent(self._policy, self._policy_label, self._update_status, robot)
+            run_episode(robot, [Stage(agent, config.max_steps or None)],
                         horizon=config.open_loop_horizon or None, started=self._started)
             ok = True
             steps = self.status()['steps']
             self._update_status(state='done', detail=f'episode done after {steps} steps')
             self.get_logger().info(f'episode done: {steps} steps, '
                                    f'{self.status()["inferences"]} inferences')
-        except _Stopped:
+        except Stopped:
             return
         except EpisodeError as error:
             self._fail(str(error))
@@ -302,38 +280,15 @@ class PolicyClientNode(Node):
         if self.context.ok():
             self.get_logger().error(f'{text} (no more actions are sent)')
 
-    def _check_stop(self) -> None:
-        if self._stop.is_set() or not self.context.ok():
-            raise _Stopped()
-
-    def _wait(self, predicate: Callable[[], Any], what: str, hint: str = '') -> Any:
-        """Wait (wall clock, up to timeout_s) until ``predicate()`` is truthy; return it.
-
-        The predicate runs with the message lock held, on every message and every
-        ``POLL_S`` (graph changes have no event here).
-        """
-        timeout = self.config.timeout_s
-        deadline = time.monotonic() + timeout if timeout else math.inf
-        with self._condition:
-            while True:
-                self._check_stop()
-                result = predicate()
-                if result:
-                    return result
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise EpisodeError(f'timed out after {timeout:g} s waiting for {what}'
-                                       + (f'; {hint}' if hint else ''))
-                self._condition.wait(timeout=min(left, POLL_S))
-
-    def _begin_episode(self) -> SyncedObservation:
-        """Wait for the robot, reset it, return its first observation (and set the instruction)."""
+    def _begin_episode(self) -> Tuple[SyncedObservation, str]:
+        """Wait for the robot, reset it; return its first observation and the instruction."""
         config = self.config
-        command_topic = self._command_pub.topic_name
+        command_pub = self._link.publisher
+        command_topic = command_pub.topic_name
         self._update_status(detail=f'waiting for a subscriber of {command_topic} and the '
                             'publishers of the observation topics')
         observed = [self._state_sub] + list(self._image_subs.values())
-        self._wait(lambda: self._command_pub.get_subscription_count() > 0 and all(
+        self._link.wait(lambda: command_pub.get_subscription_count() > 0 and all(
             sub.get_publisher_count() > 0 for sub in observed),
             f'the robot: a subscriber of {command_topic} and publishers of '
             f'{[sub.topic_name for sub in observed]}',
@@ -350,26 +305,17 @@ class PolicyClientNode(Node):
             margin = int(round(config.sync_tolerance_s * NS_PER_S))
             minimum = max(minimum or 0, start_ns - margin)
         self._update_status(detail='waiting for the first observation')
-        observation = self._wait(
+        observation = self._link.wait(
             lambda: self._sync.latest(minimum), 'the first observation (a joint state and '
             f'an image of each of {list(config.views)} with the same stamp)',
             'the robot nodes of this package publish only when reset or commanded: keep '
             "reset_robot true (and reset_service the robot's)" if self._reset_client is None
             else 'do the robot and the cameras stamp their messages alike (sync_tolerance_s)?')
-        self._episode_start_ns = observation.stamp_ns
-        self._instruction = self._episode_instruction(instructions_seen)
-        return observation
-
-    def _reset_policy(self, instruction: str) -> None:
-        try:
-            self._policy.reset(instruction)
-        except Exception as error:
-            raise EpisodeError(f'the policy failed to reset: {type(error).__name__}: '
-                               f'{error}') from None
+        return observation, self._episode_instruction(instructions_seen)
 
     def _started(self, instruction: str) -> None:
         """Report the episode running (the robot and the policy are reset)."""
-        start_s = self._episode_start_ns / NS_PER_S
+        start_s = self._link.start_ns / NS_PER_S
         self._update_status(state='running', detail='running', instruction=instruction,
                             episode_start_s=start_s, sim_time_s=start_s)
         self.get_logger().info(
@@ -378,8 +324,8 @@ class PolicyClientNode(Node):
 
     def _publish_instruction(self) -> None:
         publisher = self._instruction_pub
-        self._wait(lambda: publisher.get_subscription_count() > 0,
-                   f'a subscriber of {publisher.topic_name} (publish_instruction is true)')
+        self._link.wait(lambda: publisher.get_subscription_count() > 0,
+                        f'a subscriber of {publisher.topic_name} (publish_instruction is true)')
         publisher.publish(String(data=self.config.instruction))
         if not publisher.wait_for_all_acked(Duration(seconds=self.config.timeout_s or 3600)):
             raise EpisodeError(f'the instruction on {publisher.topic_name} was not '
@@ -389,12 +335,12 @@ class PolicyClientNode(Node):
         """Call the reset service; return the new episode's start (ns) if it says so."""
         client, name = self._reset_client, self._reset_name  # name: remapped
         self._update_status(detail=f'waiting for {name}')
-        self._wait(client.service_is_ready, f'the reset service {name}',
-                   'set reset_service (or remap it), or reset_robot false for a robot '
-                   'without one')
+        self._link.wait(client.service_is_ready, f'the reset service {name}',
+                        'set reset_service (or remap it), or reset_robot false for a robot '
+                        'without one')
         self._update_status(detail=f'calling {name}')
         future = client.call_async(Trigger.Request())
-        self._wait(future.done, f'the response of {name}')
+        self._link.wait(future.done, f'the response of {name}')
         response = future.result()
         if response is None or not response.success:
             raise EpisodeError(f'{name} failed: '
@@ -425,66 +371,6 @@ class PolicyClientNode(Node):
                 ' s' + (f'; using the latest one received: {latest!r}' if latest else
                         "; the policy gets '' (set the instruction parameter)"))
         return latest
-
-    def _observation(self, synced: SyncedObservation, step: int) -> PolicyObservation:
-        images = {view: conversions.image_to_rgb(message)
-                  for view, message in synced.images.items()}
-        gripper = synced.state.gripper
-        if gripper is None:
-            gripper = self._gripper_command
-            if not self._gripper_warned:
-                self._gripper_warned = True
-                self.get_logger().warning(
-                    f'the joint states have no {self._finger_joint!r}: the policy sees the '
-                    f'last gripper command as the gripper position')
-        return PolicyObservation(images=images, joint_position=synced.state.joint_position,
-                                 gripper_position=gripper, instruction=self._instruction,
-                                 step=step, calibration=self._calibration)
-
-    def _infer(self, observation: PolicyObservation, stamp_ns: int) -> np.ndarray:
-        """Return the policy's next actions [N, 8] for an observation stamped ``stamp_ns``."""
-        started = time.monotonic()
-        try:
-            actions = check_action_chunk(self._policy.infer(observation),
-                                         f'policy {self._policy_label}')
-        except Exception as error:
-            raise EpisodeError(f'the policy {self._policy_label} failed at step '
-                               f'{observation.step}: {type(error).__name__}: {error}\n'
-                               f'{traceback.format_exc()}') from None
-        elapsed = time.monotonic() - started
-        self._inference_s += elapsed
-        count = self.status()['inferences'] + 1
-        self._update_status(inferences=count, last_inference_ms=round(elapsed * 1e3, 3),
-                            mean_inference_ms=round(self._inference_s / count * 1e3, 3),
-                            sim_time_s=stamp_ns / NS_PER_S)
-        return actions
-
-    def _step_of(self, stamp_ns: int) -> int:
-        return int(round((stamp_ns - self._episode_start_ns) / STEP_NS))
-
-    def _step_time_ns(self, step: int) -> int:
-        return self._episode_start_ns + int(round(step * STEP_NS))
-
-    def _send_chunk(self, actions: np.ndarray) -> None:
-        size = self.config.chunk_points
-        names = list(self._arm_joints) + [conversions.GRIPPER_PSEUDO_JOINT]
-        for first in range(0, len(actions), size):
-            message = JointTrajectory(joint_names=names)
-            message.header.stamp = self.get_clock().now().to_msg()
-            for index, row in enumerate(actions[first:first + size]):
-                nanoseconds = int(round((index + 1) * STEP_NS))
-                message.points.append(JointTrajectoryPoint(
-                    # Arm positions are not given (NaN): the velocities are the command.
-                    positions=[math.nan] * ARM_DOF + [float(row[ARM_DOF])],
-                    velocities=[float(v) for v in row[:ARM_DOF]] + [0.0],
-                    time_from_start=DurationMessage(sec=nanoseconds // NS_PER_S,
-                                                    nanosec=nanoseconds % NS_PER_S)))
-            self._command_pub.publish(message)
-        self._gripper_command = float(actions[-1, ARM_DOF])
-
-    def _send_action(self, action: np.ndarray) -> None:
-        self._command_pub.publish(Float64MultiArray(data=[float(v) for v in action]))
-        self._gripper_command = float(action[ARM_DOF])
 
     # shutdown
 
@@ -520,143 +406,43 @@ class _NodeAgent(Agent):
     passed on as it gives them.
     """
 
-    def __init__(self, node: PolicyClientNode, robot: '_RobotEnvironment'):
-        self._node = node
+    def __init__(self, policy: Policy, label: str, report: Callable[..., None],
+                 robot: RobotEnvironment):
+        """Run ``policy`` (named ``label``) on ``robot`` (its ``observed_ns``)."""
+        self._policy = policy
+        self._label = label
+        self._report = report
         self._robot = robot
+        self._inferences = 0
+        self._inference_s = 0.0
 
     def reset(self, instruction: str) -> None:
         """Reset the policy (EpisodeError if it fails)."""
-        self._node._reset_policy(instruction)
+        try:
+            self._policy.reset(instruction)
+        except Exception as error:
+            raise EpisodeError(f'the policy failed to reset: {type(error).__name__}: '
+                               f'{error}') from None
 
     def act(self, observation: PolicyObservation) -> np.ndarray:
         """Return the policy's actions [N, 8] (EpisodeError if it fails)."""
-        return self._node._infer(observation, self._robot.observed_ns)
-
-
-class _RobotEnvironment(Environment):
-    """The robot on the ROS graph as the runner's environment (the worker thread only).
-
-    Its reset waits for the robot, calls its reset service and waits for the first
-    observation; every wait ends with EpisodeError after timeout_s, or _Stopped.
-    """
-
-    def __init__(self, node: PolicyClientNode):
-        self._node = node
-        self.observed_ns = 0
-        """Stamp of the latest observation given to the policy, ns."""
-
-    def reset(self) -> str:
-        """Start the episode on the robot; return its instruction."""
-        self._synced = self._node._begin_episode()
-        return self._node._instruction
-
-    def _observe(self, synced: SyncedObservation, step: int) -> PolicyObservation:
-        self.observed_ns = synced.stamp_ns
-        return self._node._observation(synced, step)
-
-
-class _ChunkRobot(_RobotEnvironment):
-    """``mode: chunk``: each chunk is sent at once, as one ``JointTrajectory``.
-
-    The robot's observation of the chunk's last step (stamped at the expected sim time)
-    ends it; a step is a stamp's offset from the episode's start.
-    """
-
-    @property
-    def steps(self) -> int:
-        """Return the step of the latest observation (_Stopped once the node stops)."""
-        self._node._check_stop()
-        return self._node._step_of(self._synced.stamp_ns)
-
-    def observe(self) -> PolicyObservation:
-        """Return the latest observation (the one that ended the last chunk)."""
-        return self._observe(self._synced, self._node._step_of(self._synced.stamp_ns))
-
-    def apply(self, actions: np.ndarray) -> None:
-        """Send the chunk; wait for the robot's observation of its last step."""
-        node = self._node
-        step = node._step_of(self._synced.stamp_ns)
-        node._send_chunk(actions)
-        target = step + len(actions)
-        expected = node._step_time_ns(target)
-        margin = int(round(node.config.sync_tolerance_s * NS_PER_S))
-        node._update_status(detail=f'waiting for the observation of step {target}')
-        self._synced = node._wait(
-            lambda: node._sync.latest(expected - margin),
-            f'the observation of step {target} (stamped {expected / NS_PER_S:.6f} s, '
-            f'after the chunk of {len(actions)} actions sent at step {step})',
-            'did the robot refuse the chunk (see its log: chunk_steps, '
-            "max_episode_steps)? chunk_points must not exceed the robot's chunk_steps")
-        node._update_status(steps=node._step_of(self._synced.stamp_ns), detail='running',
-                            sim_time_s=self._synced.stamp_ns / NS_PER_S)
-
-
-class _StreamRobot(_RobotEnvironment):
-    """``mode: stream``: the chunk mode's loop with each chunk paced to the node clock.
-
-    One action per 15 Hz tick of the node clock (``use_sim_time``: sim or wall time),
-    the ticks counted from the first step; a step is an action sent. The next chunk is
-    inferred at the tick after the last action of a chunk, from the latest observation.
-    Ticks missed (the policy or the graph too slow) are skipped and counted as late.
-    """
-
-    def reset(self) -> str:
-        """Start the episode; the ticks start at the first step."""
-        instruction = super().reset()
-        self._clock = self._node.get_clock()
-        self._period_ns = int(round(STEP_NS))
-        self._start: Optional[Time] = None
-        self._tick = 0
-        self._sent = 0
-        self._late = 0
-        return instruction
-
-    @property
-    def steps(self) -> int:
-        """Return the actions sent (_Stopped once the node stops)."""
-        self._node._check_stop()
-        if self._start is None:
-            self._start = self._clock.now()
-        return self._sent
-
-    def _wait_for_tick(self) -> None:
-        """Sleep until the current tick (the first is now)."""
-        if not self._tick:
-            return
-        clock = self._clock
-        target = Time(nanoseconds=self._start.nanoseconds + self._tick * self._period_ns,
-                      clock_type=clock.clock_type)
+        stamp_ns = self._robot.observed_ns
+        started = time.monotonic()
         try:
-            clock.sleep_until(target, self._node.context)
-        except NotInitializedException:
-            raise _Stopped() from None
-        self._node._check_stop()
-
-    def observe(self) -> PolicyObservation:
-        """Wait for the tick; return the latest complete observation."""
-        self._wait_for_tick()
-        node = self._node
-        with node._condition:
-            synced = node._sync.latest()
-        if synced is None:
-            raise EpisodeError('no complete observation to infer from (the joint '
-                               'states and images stopped matching)')
-        return self._observe(synced, self._sent)
-
-    def apply(self, actions: np.ndarray) -> None:
-        """Send the actions one per tick."""
-        node = self._node
-        for index, action in enumerate(actions):
-            if index:
-                node._check_stop()
-                self._wait_for_tick()
-            node._send_action(action)
-            self._sent += 1
-            now = self._clock.now().nanoseconds - self._start.nanoseconds
-            next_tick = max(self._tick + 1, now // self._period_ns + 1)
-            self._late += next_tick - self._tick - 1
-            self._tick = next_tick
-            node._update_status(steps=self._sent, late_ticks=self._late)
+            actions = check_action_chunk(self._policy.infer(observation),
+                                         f'policy {self._label}')
+        except Exception as error:
+            raise EpisodeError(f'the policy {self._label} failed at step '
+                               f'{observation.step}: {type(error).__name__}: {error}\n'
+                               f'{traceback.format_exc()}') from None
+        elapsed = time.monotonic() - started
+        self._inference_s += elapsed
+        self._inferences += 1
+        count = self._inferences
+        self._report(inferences=count, last_inference_ms=round(elapsed * 1e3, 3),
+                     mean_inference_ms=round(self._inference_s / count * 1e3, 3),
+                     sim_time_s=stamp_ns / NS_PER_S)
+        return actions
 
 
 def main(args: Optional[Sequence[str]] = None, policy: Optional[Policy] = None) -> NoReturn:
