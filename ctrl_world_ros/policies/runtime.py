@@ -6,7 +6,7 @@ After the openpi client runtime's Environment / Agent / Runtime split:
   returning its instruction), counts its control steps (``steps``), gives the policy's
   observation (``observe``) and executes a chunk of actions (``apply``). The simulator
   and the world model (``evaluation/environments.py``) and the ROS robot of the policy
-  client node (``ros/policy_client_node.py``, whose stream mode paces each chunk to the
+  client node (``ros/policy_client_robot.py``, whose stream mode paces each chunk to the
   clock) are environments.
 - an :class:`Agent` chooses the actions; :class:`PolicyAgent` runs a
   :class:`~ctrl_world_ros.policies.base.Policy` with checked, DROID-normalised actions.
