@@ -20,8 +20,8 @@ from ctrl_world_ros.robot.adapters.chunks import ChunkSet
 BLEND_WEIGHT = 0.45
 """Weight of the fitted impedance model in the shipped blend: the weight of
 :data:`WEIGHT_GRID` with the lowest mean leave-one-episode-out joint MAE over the 9
-DROID folds (the nested selection, each fold's weight chosen on the other 8, picks 0.4
-to 0.5; docs/results.md)."""
+DROID folds (a nested selection, each fold's weight by an inner leave-one-episode-out
+on its own episodes, picks 0.35 to 0.5; docs/results.md)."""
 
 WEIGHT_GRID: Tuple[float, ...] = tuple(round(0.05 * i, 2) for i in range(21))
 """Weights scored on every cross-validation fold (0, 0.05, ..., 1)."""
