@@ -1,4 +1,4 @@
-"""Benchmark: how far each adapter's imagined arm is from the simulator's for the same commands.
+r"""Benchmark: how far each adapter's imagined arm is from the simulator's for the same commands.
 
 Reads recorded simulator episodes (MCAPs with ``/joint_states`` and the commands, e.g. the
 ``*.sim.mcap`` files of ``ctrl-world improve run --imagine-in simulator``), cuts them into

@@ -29,7 +29,7 @@ def _random_official(path: Path) -> Path:
 
 
 def _episode(seed: int, steps: int = 60) -> DroidEpisode:
-    """An arm that lags its commands (first-order), with a gripper that follows."""
+    """Return an arm that lags its commands (first-order), with a gripper that follows."""
     rng = np.random.default_rng(seed)
     v = np.cumsum(rng.normal(0, 0.08, (steps, 7)), axis=0).clip(-1, 1)
     q = np.zeros((steps, 7))
