@@ -1,7 +1,14 @@
 """Fixtures of the model tests."""
 
+from dataclasses import replace
+
 import pytest
 import torch
+
+from ctrl_world_ros.model.composite.config import get_composite_config
+from ctrl_world_ros.model.composite.model import CompositeWorldModel
+from ctrl_world_ros.model.shipped import SIM_START
+from ctrl_world_ros.rollout.initial_observation import from_episode_bag
 
 
 @pytest.fixture(autouse=True, scope='module')
@@ -15,3 +22,20 @@ def _one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope='module')
+def start():
+    """Return the shipped simulator start frame (with its calibration) at the tiny size."""
+    config = get_composite_config('composite_tiny')
+    return from_episode_bag(SIM_START).resized(config.view_height, config.view_width)
+
+
+@pytest.fixture
+def tiny_model():
+    """Return a factory: ``tiny_model(**fields)``, a seeded random composite_tiny model."""
+    def build(**fields) -> CompositeWorldModel:
+        torch.manual_seed(0)
+        return CompositeWorldModel(replace(get_composite_config('composite_tiny'),
+                                           **fields)).eval()
+    return build

@@ -1,33 +1,16 @@
 """The compositing model's first-frame candidates and its sampling-time settings."""
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 import torch
 
 from ctrl_world_ros.model.composite.config import CompositeConfig, get_composite_config
 from ctrl_world_ros.model.composite.geometry import GeometryBuilder
-from ctrl_world_ros.model.composite.model import CompositeWorldModel, unstack_views
-from ctrl_world_ros.model.shipped import SIM_START
+from ctrl_world_ros.model.composite.model import unstack_views
 from ctrl_world_ros.robot.arm_geometry import ArmRenderer
-from ctrl_world_ros.rollout.initial_observation import from_episode_bag
 
 MOVED = np.array([0.25, 0.15, 0.0, -0.2, 0.0, 0.2, 0.0])
 """A joint offset that moves every link of the arm in both exterior views (rad)."""
-
-
-@pytest.fixture(scope='module')
-def start():
-    """Return the shipped simulator start frame (with its calibration) at the tiny size."""
-    config = get_composite_config('composite_tiny')
-    return from_episode_bag(SIM_START).resized(config.view_height, config.view_width)
-
-
-def _model(**fields) -> CompositeWorldModel:
-    torch.manual_seed(0)
-    config = replace(get_composite_config('composite_tiny'), **fields)
-    return CompositeWorldModel(config).eval()
 
 
 def _geometry(start, reference_joints, future_joints):
@@ -62,10 +45,10 @@ def test_the_reference_maps_a_still_arm_onto_itself(start):
     assert geometry.reference_static_valid[0, 2].mean() > 0.99
 
 
-def test_the_arm_candidate_is_taken_from_the_reference_frame(start):
+def test_the_arm_candidate_is_taken_from_the_reference_frame(start, tiny_model):
     geometry = _geometry(start, start.joint_position, start.joint_position + MOVED)
     degraded = np.full_like(start.images, 77)  # an imagined current frame gone flat
-    model = _model(reference_frame=True)
+    model = tiny_model(reference_frame=True)
     inputs = _prepare(model, start, geometry, degraded, start.images)
     arm = unstack_views(inputs.arm[0], 3)[0]  # [V, H, W, 3]
     valid = geometry.reference_valid[0] > 0
@@ -79,17 +62,18 @@ def test_the_arm_candidate_is_taken_from_the_reference_frame(start):
     assert landed.mean() > 0.5
     assert np.abs(static[landed].astype(int) - 77).mean() > 20
     # without the setting the same inputs take the current frame
-    plain = _prepare(_model(reference_frame=False), start, geometry, degraded,
+    plain = _prepare(tiny_model(reference_frame=False), start, geometry, degraded,
                      start.images)
     assert np.all(unstack_views(plain.static[0], 3)[0, 2] == 77)
 
 
-def test_links_neither_frame_shows_are_painted_in_their_reference_colour(start):
+def test_links_neither_frame_shows_are_painted_in_their_reference_colour(start,
+                                                                         tiny_model):
     geometry = _geometry(start, start.joint_position, start.joint_position + MOVED)
     hidden = (geometry.future_link[0] >= 0) & (geometry.reference_valid[0] < 0.5) & (
         geometry.arm_valid[0] < 0.5)
     assert hidden[:2].any()
-    model = _model(reference_frame=True, fill_unseen_links=True)
+    model = tiny_model(reference_frame=True, fill_unseen_links=True)
     inputs = _prepare(model, start, geometry, start.images, start.images)
     offered = inputs.arm_valid[0, 0, 0].numpy().reshape(hidden.shape) > 0.5
     arm = unstack_views(inputs.arm[0], 3)[0]
@@ -107,11 +91,12 @@ def test_links_neither_frame_shows_are_painted_in_their_reference_colour(start):
     assert filled
 
 
-def test_a_negative_generated_offset_hands_the_pixels_to_the_shown_candidates(start):
+def test_a_negative_generated_offset_hands_the_pixels_to_the_shown_candidates(
+        start, tiny_model):
     geometry = _geometry(start, start.joint_position, start.joint_position + MOVED)
     generated = []
     for offset in (0.0, -20.0):
-        model = _model(generated_logit_offset=offset)
+        model = tiny_model(generated_logit_offset=offset)
         inputs = _prepare(model, start, geometry, start.images, start.images)
         frames, weight = model.sample(inputs, 1, torch.Generator().manual_seed(0),
                                       return_generated=True)

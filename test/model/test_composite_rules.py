@@ -1,34 +1,17 @@
 """The compositing model's geometry rules: pixels whose source the robot's geometry knows."""
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 import torch
 
 from ctrl_world_ros.model.composite.config import CompositeConfig, get_composite_config
 from ctrl_world_ros.model.composite.geometry import GeometryBuilder
-from ctrl_world_ros.model.composite.model import CompositeWorldModel, unstack_views
+from ctrl_world_ros.model.composite.model import unstack_views
 from ctrl_world_ros.model.composite.rules import forced_candidates, NETWORK
-from ctrl_world_ros.model.shipped import SIM_START
 from ctrl_world_ros.robot.arm_geometry import ArmRenderer
-from ctrl_world_ros.rollout.initial_observation import from_episode_bag
 
 MOVED = np.array([0.25, 0.15, 0.0, -0.2, 0.0, 0.2, 0.0])
 """A joint offset that moves every link of the arm in both exterior views (rad)."""
-
-
-@pytest.fixture(scope='module')
-def start():
-    """Return the shipped simulator start frame (with its calibration) at the tiny size."""
-    config = get_composite_config('composite_tiny')
-    return from_episode_bag(SIM_START).resized(config.view_height, config.view_width)
-
-
-def _model(**fields) -> CompositeWorldModel:
-    torch.manual_seed(0)
-    return CompositeWorldModel(replace(get_composite_config('composite_tiny'),
-                                       **fields)).eval()
 
 
 def _geometry(start, future_joints, gripper_future=None):
@@ -48,8 +31,8 @@ def _forced(model, geometry, gripper_now=0.0, gripper_then=0.0):
                              np.array([gripper_then]), hand_link=geometry.hand_link)
 
 
-def test_arm_pixels_take_the_arm_and_vacated_pixels_the_memory(start):
-    model = _model(geometry_rules=True)
+def test_arm_pixels_take_the_arm_and_vacated_pixels_the_memory(start, tiny_model):
+    model = tiny_model(geometry_rules=True)
     geometry = _geometry(start, start.joint_position + MOVED)
     forced = _forced(model, geometry)
     names = model.config.candidates
@@ -70,8 +53,8 @@ def test_arm_pixels_take_the_arm_and_vacated_pixels_the_memory(start):
     assert not np.any(forced[0][geometry.carry_future[0]] == names.index('carried'))
 
 
-def test_a_closed_gripper_carries_what_is_below_the_fingers(start):
-    model = _model(geometry_rules=True)
+def test_a_closed_gripper_carries_what_is_below_the_fingers(start, tiny_model):
+    model = tiny_model(geometry_rules=True)
     geometry = _geometry(start, start.joint_position + MOVED, gripper_future=1.0)
     forced = _forced(model, geometry, gripper_now=1.0, gripper_then=1.0)
     gate = geometry.change[0, :2] > 0.5
@@ -82,13 +65,13 @@ def test_a_closed_gripper_carries_what_is_below_the_fingers(start):
     assert np.all(forced[0, :2][carry | hand] == carried)  # the hand and what it holds
 
 
-def test_sampled_pixels_are_the_forced_candidates_exactly(start):
+def test_sampled_pixels_are_the_forced_candidates_exactly(start, tiny_model):
     geometry = _geometry(start, start.joint_position + MOVED)
     memory = np.full_like(start.images, 200)
     pose = np.zeros((1, 2, 7))
     frames = {}
     for rules in (True, False):
-        model = _model(geometry_rules=rules)
+        model = tiny_model(geometry_rules=rules)
         inputs = model.prepare(start.images[None], [geometry], memory[None],
                                np.ones((1,) + start.images.shape[:3], bool), pose[:, 0],
                                pose[:, 1:], reference=start.images[None])
