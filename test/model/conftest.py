@@ -33,7 +33,7 @@ def start():
 
 @pytest.fixture
 def tiny_model():
-    """Return a factory: ``tiny_model(**fields)``, a seeded random composite_tiny model."""
+    """Return a factory of seeded random composite_tiny models (config fields as keywords)."""
     def build(**fields) -> CompositeWorldModel:
         torch.manual_seed(0)
         return CompositeWorldModel(replace(get_composite_config('composite_tiny'),
