@@ -227,10 +227,14 @@ class ArmRenderer:
             bits |= self.carry_bit
         return bits
 
+    def tcp_point(self, flange: np.ndarray) -> np.ndarray:
+        """Return the grasp point [3] in the base frame with the flange at ``flange`` [4, 4], m."""
+        flange = np.asarray(flange, dtype=np.float64)
+        return flange[:3, 3] + self._tcp_offset * flange[:3, 2]
+
     def tcp_pixel(self, flange: np.ndarray, calibration: CameraCalibration) -> np.ndarray:
         """Return the pixel (u, v) [2] of the grasp point with the flange at ``flange`` [4, 4]."""
-        point = flange[:3, 3] + self._tcp_offset * flange[:3, 2]
-        uv, _ = project_points(calibration, point)
+        uv, _ = project_points(calibration, self.tcp_point(flange))
         return uv
 
 

@@ -9,8 +9,12 @@ Euler steps of the model.
 With the config's ``grasp_memory`` the memory under the grasp point follows the gripper: when it
 closes the remembered pixels there are forgotten (the object may leave with the hand;
 the model then sees the surroundings inpainted), when it opens they are taken from the
-frame of the release (what the hand lets go stays where it was put). Without a
-calibration the model runs without arm masks (said once in the log).
+frame of the release (what the hand lets go stays where it was put). With its
+``held_object`` the held object is a layer of its own instead
+(:mod:`~ctrl_world_ros.model.composite.held_object`): found in the memory where the gripper
+closes, drawn moved with the grasp point into the published frames, written into the
+memory where the gripper opens. Without a calibration the model runs without arm masks
+(said once in the log).
 """
 
 import logging
@@ -21,6 +25,7 @@ import torch
 
 from ctrl_world_ros.model.cancellation import StopCheck
 from ctrl_world_ros.model.composite.geometry import GeometryBuilder
+from ctrl_world_ros.model.composite.held_object import find_held_object, HeldObjectLayer
 from ctrl_world_ros.model.composite.model import CompositeWorldModel, unstack_views
 from ctrl_world_ros.robot.arm_geometry import ArmRenderer
 from ctrl_world_ros.robot.camera import RigCalibration
@@ -62,6 +67,7 @@ class CompositePredictor:
         self._first_poses: Optional[np.ndarray] = None
         self._warned = False
         self._grasp_memory = cfg.grasp_memory if grasp_memory is None else bool(grasp_memory)
+        self._layer: Optional[HeldObjectLayer] = None
 
     @property
     def calibrated(self) -> bool:
@@ -86,6 +92,8 @@ class CompositePredictor:
         self._first = np.array(images, np.uint8)
         self._first_poses = self._builder.renderer.link_poses(
             np.asarray(joints, np.float64)[None])[0]
+        self._layer = (HeldObjectLayer(rig.on_flange) if rig is not None
+                       and self._model.config.held_object else None)
         if rig is not None:
             self._remember(images[None], self._builder.occupancy(self._first_poses, rig)[None])
 
@@ -130,11 +138,49 @@ class CompositePredictor:
                 shape = (generated.shape[1], views, -1, generated.shape[-1])
                 made = (generated[0].reshape(shape) > 0.5).cpu().numpy()
                 kept = kept | made[:valid_frames]
+            if self._layer is not None:
+                kept = kept | self._draw_held(images[:valid_frames], link_poses[1:],
+                                              np.asarray(grippers, np.float64),
+                                              geometry.arm_future > 0.5)
             self._remember(images[:valid_frames], kept)
-            if self._grasp_memory:
+            if self._grasp_memory and self._layer is None:
                 self._follow_gripper(images[:valid_frames], geometry.carry_future,
                                      np.asarray(grippers, np.float64)[:valid_frames + 1])
         return images
+
+    def _draw_held(self, frames: np.ndarray, link_poses: np.ndarray, grippers: np.ndarray,
+                   arm: np.ndarray) -> np.ndarray:
+        """Draw the held object into a chunk's frames in place; return where [N, V, H, W].
+
+        ``frames`` [N, V, H, W, 3] are the published frames, ``link_poses`` [F >= N, L, 4,
+        4] theirs, ``grippers`` [N + 1] the gripper now and at them, ``arm`` [F, V, H, W]
+        the arm in them. The object is looked for in the memory where the gripper closes
+        and written into it where the gripper opens
+        (:mod:`~ctrl_world_ros.model.composite.held_object`).
+        """
+        renderer = self._builder.renderer
+        shown = np.zeros(frames.shape[:4], bool)
+        for index, frame in enumerate(frames):
+            flange = link_poses[index][renderer.flange_index]
+            cameras = self._rig.at(flange)
+            point = renderer.tcp_point(flange)
+            before, after = grippers[index], grippers[index + 1]
+            if self._layer.held is None and before < GRIPPER_ACTS <= after:
+                held, cleared = find_held_object(self._background, self._valid, cameras,
+                                                 self._rig.on_flange, point)
+                if held is not None:
+                    self._background = cleared
+                    LOGGER.debug('holding an object of %.3f m', held.size)
+                self._layer.grasp(held)
+            released = self._layer.held is not None and after < GRIPPER_ACTS
+            filled = np.where(self._valid[..., None], self._background, frame)
+            shown[index] = self._layer.draw(frame, filled, arm[index], cameras, point,
+                                            released)
+            if released:
+                self._background[shown[index]] = frame[shown[index]]
+                self._valid |= shown[index]
+        self._layer.end_chunk()
+        return shown
 
     def _follow_gripper(self, frames: np.ndarray, carry: np.ndarray,
                         grippers: np.ndarray) -> None:

@@ -17,7 +17,8 @@ ARM_CANDIDATE = 'arm'
 _LEGACY = types.MappingProxyType({
     'use_arm_warp': False, 'inpaint_memory': False, 'grasp_memory': False,
     'hard_mixture': False, 'reference_frame': False, 'generated_logit_offset': 0.0,
-    'remember_generated': True, 'fill_unseen_links': False, 'geometry_rules': False})
+    'remember_generated': True, 'fill_unseen_links': False, 'geometry_rules': False,
+    'held_object': False})
 """Values of fields added later, for config.json files written before them."""
 
 
@@ -84,6 +85,11 @@ class CompositeConfig:
             pixels the arm candidate, the pixels the arm leaves the memory, the carry
             region while the gripper is closed the carried candidate; sampling and
             training alike); the network decides the rest.
+        held_object: in imagination the object the gripper closes on is a layer of its
+            own (:mod:`~ctrl_world_ros.model.composite.held_object`: found in the
+            background memory at the grasp point, drawn moved with it into every published
+            frame while held, written into the memory where it is let go; replaces
+            ``grasp_memory``; sampling only).
         pose_low: lower bound of the pose normalisation (xyz m, euler rad, gripper).
         pose_high: upper bound of the pose normalisation.
 
@@ -119,6 +125,7 @@ class CompositeConfig:
     remember_generated: bool = True
     fill_unseen_links: bool = False
     geometry_rules: bool = False
+    held_object: bool = False
     pose_low: Tuple[float, ...] = (0.2, -0.6, -0.05, -math.pi, -math.pi, -math.pi, 0.0)
     pose_high: Tuple[float, ...] = (0.9, 0.6, 0.8, math.pi, math.pi, math.pi, 1.0)
 
@@ -160,7 +167,8 @@ class CompositeConfig:
             _fail('change_dilation', self.change_dilation, 'an int in [0, 16]')
         for name in ('use_memory', 'use_carried', 'use_masks', 'use_arm_warp',
                      'inpaint_memory', 'grasp_memory', 'hard_mixture', 'reference_frame',
-                     'remember_generated', 'fill_unseen_links', 'geometry_rules'):
+                     'remember_generated', 'fill_unseen_links', 'geometry_rules',
+                     'held_object'):
             if not isinstance(getattr(self, name), bool):
                 _fail(name, getattr(self, name), 'a bool')
         if len(self.pose_low) != 7 or len(self.pose_high) != 7 or not all(
@@ -234,6 +242,7 @@ _REGISTRY: Mapping[str, Callable[[], CompositeConfig]] = types.MappingProxyType(
     'default_no_generated_offset': _ablation('default_no_generated_offset',
                                              generated_logit_offset=0.0),
     'default_geometry_rules': _ablation('default_geometry_rules', geometry_rules=True),
+    'default_held_object': _ablation('default_held_object', held_object=True),
 })
 
 

@@ -1,0 +1,231 @@
+"""The object the gripper holds, as a layer of its own (imagination, fixed and flange views).
+
+Measured cause (``docs/results.md``): in imagination a grasped object never left its place.
+Its pixels sit in the hand's FK silhouette, the background memory behind them was kept
+from before the grasp, and once the hand has gone the current frame holds them outside the
+change gate. Here the robot's own knowledge moves it:
+
+* at the frame the gripper closes (:func:`find_held_object`): in each fixed view, the
+  background memory's pixels within :data:`SEARCH_RADIUS` of the grasp point's projection
+  that differ from the memory inpainted there from its surroundings are the object (none:
+  the grasp missed, nothing is held);
+* while it is held (:meth:`HeldObjectLayer.draw`): a fixed view shows it moved with the
+  grasp point's projection, and where it was the background takes its place; a camera on
+  the flange shows a cube of the object's size and median colour at the grasp point;
+* at the release: it comes to rest below the grasp point at the height it was grasped from
+  (a table-level support; a block released onto another one is drawn sunk into it), and
+  the background memory takes it there.
+
+Plain numpy + OpenCV; what the layer needs is what a robot has: the published frames, the
+background memory, the grasp point from FK and the rig calibration.
+"""
+
+from dataclasses import dataclass
+from typing import Optional, Sequence, Tuple
+
+import cv2
+import numpy as np
+
+from ctrl_world_ros.robot.camera import CameraCalibration, project_points
+
+SEARCH_RADIUS = 0.035
+"""Radius around the grasp point where the held object is looked for, m."""
+
+COLOUR_THRESHOLD = 40.0
+"""RGB distance (0-255 scale) from the inpainted background above which a pixel is object."""
+
+MIN_PIXELS = 3
+"""Object pixels a fixed view needs to count as showing the object."""
+
+SIZE_RANGE = (0.015, 0.08)
+"""Bounds of the object's estimated edge, m."""
+
+
+@dataclass(frozen=True)
+class HeldObject:
+    """An object in the gripper as the fixed views saw it at the grasp (V views of H x W).
+
+    Attributes:
+        pixels: [V, H, W, 3] uint8 the object's pixels at the grasp (0 elsewhere).
+        mask: [V, H, W] bool where the object was at the grasp (empty for a flange view).
+        anchor: [V, 2] float64 the grasp point's pixel (u, v) at the grasp.
+        rest_height: the grasp point's height at the grasp, m (where it comes to rest).
+        colour: [3] uint8 the object's median colour.
+        size: the object's estimated edge, m.
+
+    """
+
+    pixels: np.ndarray
+    mask: np.ndarray
+    anchor: np.ndarray
+    rest_height: float
+    colour: np.ndarray
+    size: float
+
+
+def _disk(shape: Tuple[int, int], centre: np.ndarray, radius: float) -> np.ndarray:
+    rows, cols = np.ogrid[0:shape[0], 0:shape[1]]
+    return (cols - centre[0]) ** 2 + (rows - centre[1]) ** 2 <= radius ** 2
+
+
+def _radius_pixels(camera: CameraCalibration, point: np.ndarray, radius: float) -> float:
+    _, depth = project_points(camera, point)
+    return float(camera.fx * radius / max(float(depth), 1e-3))
+
+
+def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
+                     cameras: Sequence[CameraCalibration], on_flange: Sequence[bool],
+                     grasp_point: np.ndarray) -> Tuple[Optional[HeldObject], np.ndarray]:
+    """Return the object at the grasp point (None: nothing there) and the memory without it.
+
+    Args:
+        memory: [V, H, W, 3] uint8 the background memory.
+        memory_valid: [V, H, W] bool where it holds a pixel.
+        cameras: each view's calibration with the flange at the grasp (model size).
+        on_flange: per view, whether its camera rides on the flange.
+        grasp_point: [3] the grasp point in the base frame, m.
+
+    Returns:
+        The object, and [V, H, W, 3] the memory with the object's pixels replaced by the
+        inpainted background (the memory itself when nothing is held).
+
+    """
+    views, height, width = memory.shape[:3]
+    grasp_point = np.asarray(grasp_point, np.float64)
+    mask = np.zeros((views, height, width), bool)
+    anchor = np.zeros((views, 2))
+    cleared = memory.copy()
+    sizes, colours = [], []
+    for view in range(views):
+        if on_flange[view]:
+            continue
+        camera = cameras[view]
+        anchor[view] = project_points(camera, grasp_point)[0]
+        radius = _radius_pixels(camera, grasp_point, SEARCH_RADIUS)
+        region = _disk((height, width), anchor[view], radius) & memory_valid[view]
+        if region.sum() < MIN_PIXELS:
+            continue
+        background = cv2.inpaint(memory[view], region.astype(np.uint8), 3, cv2.INPAINT_TELEA)
+        distance = np.linalg.norm(memory[view].astype(np.float32)
+                                  - background.astype(np.float32), axis=-1)
+        found = region & (distance > COLOUR_THRESHOLD)
+        if found.sum() < MIN_PIXELS:
+            continue
+        mask[view] = found
+        cleared[view][found] = background[found]
+        colours.append(memory[view][found])
+        _, depth = project_points(camera, grasp_point)
+        sizes.append(float(np.sqrt(found.sum())) * float(depth) / camera.fx)
+    if not colours:
+        return None, memory
+    pixels = np.where(mask[..., None], memory, 0).astype(np.uint8)
+    colour = np.median(np.concatenate(colours), axis=0).astype(np.uint8)
+    size = float(np.clip(np.median(sizes), *SIZE_RANGE))
+    return HeldObject(pixels, mask, anchor, float(grasp_point[2]), colour, size), cleared
+
+
+def _shifted(image: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """Return ``image`` [H, W, ...] moved by the whole-pixel ``offset`` (u, v); 0 outside."""
+    du, dv = (int(round(float(o))) for o in offset)
+    out = np.zeros_like(image)
+    height, width = image.shape[:2]
+    src_rows = slice(max(0, -dv), min(height, height - dv))
+    dst_rows = slice(max(0, dv), min(height, height + dv))
+    src_cols = slice(max(0, -du), min(width, width - du))
+    dst_cols = slice(max(0, du), min(width, width + du))
+    if src_rows.start < src_rows.stop and src_cols.start < src_cols.stop:
+        out[dst_rows, dst_cols] = image[src_rows, src_cols]
+    return out
+
+
+class HeldObjectLayer:
+    """Draws a held object into the published frames of one episode (see the module).
+
+    Args:
+        on_flange: per view, whether its camera rides on the flange.
+
+    """
+
+    def __init__(self, on_flange: Sequence[bool]) -> None:
+        """Start with nothing held."""
+        self._on_flange = tuple(bool(v) for v in on_flange)
+        self._held: Optional[HeldObject] = None
+        self._shown: Optional[np.ndarray] = None  # [V, H, W] where it was drawn last
+        self._resting: Optional[Tuple[np.ndarray, np.ndarray]] = None  # mask, pixels
+
+    @property
+    def held(self) -> Optional[HeldObject]:
+        """Return the held object (None: nothing held)."""
+        return self._held
+
+    def grasp(self, held: Optional[HeldObject]) -> None:
+        """Start holding ``held`` (from :func:`find_held_object`; None: the grasp missed)."""
+        self._held = held
+        self._shown = None if held is None else held.mask.copy()
+        self._resting = None
+
+    def end_chunk(self) -> None:
+        """Forget the object let go in this chunk (the next current frame shows it)."""
+        self._resting = None
+
+    def draw(self, frame: np.ndarray, background: np.ndarray, arm: np.ndarray,
+             cameras: Sequence[CameraCalibration], grasp_point: np.ndarray,
+             released: bool) -> np.ndarray:
+        """Draw the held object into ``frame`` in place; return where it is [V, H, W] bool.
+
+        Args:
+            frame: [V, H, W, 3] uint8 a published frame (changed in place).
+            background: [V, H, W, 3] uint8 the background where the object was drawn
+                before (the memory).
+            arm: [V, H, W] bool the arm in this frame (not painted over by the background).
+            cameras: each view's calibration at this frame.
+            grasp_point: [3] the grasp point at this frame, m.
+            released: the gripper opened at this frame: the object comes to rest below
+                the grasp point and nothing is held afterwards (the later frames of the
+                chunk show it there, until :meth:`end_chunk`).
+
+        """
+        held = self._held
+        drawn = np.zeros(frame.shape[:3], bool)
+        if held is None:
+            if self._resting is not None:  # let go earlier in this chunk: it stays there
+                mask, pixels = self._resting
+                drawn = mask & ~arm
+                frame[drawn] = pixels[drawn]
+            return drawn
+        grasp_point = np.asarray(grasp_point, np.float64)
+        point = (np.array([grasp_point[0], grasp_point[1], held.rest_height]) if released
+                 else grasp_point)
+        for view in range(frame.shape[0]):
+            if self._on_flange[view]:
+                if not released:
+                    drawn[view] = self._draw_cube(frame[view], cameras[view], grasp_point)
+                continue
+            leave = self._shown[view] & ~arm[view]
+            frame[view][leave] = background[view][leave]
+            offset = project_points(cameras[view], point)[0] - held.anchor[view]
+            drawn[view] = _shifted(held.mask[view], offset)
+            pixels = _shifted(held.pixels[view], offset)
+            frame[view][drawn[view]] = pixels[drawn[view]]
+        if released:
+            self._resting = (drawn.copy(), np.where(drawn[..., None], frame, 0))
+            self._held = None
+            self._shown = None
+        else:
+            self._shown = drawn
+        return drawn
+
+    def _draw_cube(self, image: np.ndarray, camera: CameraCalibration,
+                   centre: np.ndarray) -> np.ndarray:
+        """Paint the held cube (edge ``size``, axis-aligned) into ``image``; return its mask."""
+        half = self._held.size / 2.0
+        corners = centre + half * np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1)
+                                             for z in (-1, 1)], np.float64)
+        uv, depth = project_points(camera, corners)
+        mask = np.zeros(image.shape[:2], np.uint8)
+        if (depth > 1e-3).all():
+            hull = cv2.convexHull(np.round(uv).astype(np.int32))
+            cv2.fillConvexPoly(mask, hull, 1)
+        region = mask > 0
+        image[region] = self._held.colour
+        return region
