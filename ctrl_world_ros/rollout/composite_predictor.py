@@ -179,7 +179,6 @@ class CompositePredictor:
             if released:
                 self._background[shown[index]] = frame[shown[index]]
                 self._valid |= shown[index]
-        self._layer.end_chunk()
         return shown
 
     def _follow_gripper(self, frames: np.ndarray, carry: np.ndarray,

@@ -13,8 +13,9 @@ change gate. Here the robot's own knowledge moves it:
   grasp point's projection, and where it was the background takes its place; a camera on
   the flange shows a cube of the object's size and median colour at the grasp point;
 * at the release: it comes to rest below the grasp point at the height it was grasped from
-  (a table-level support; a block released onto another one is drawn sunk into it), and
-  the background memory takes it there.
+  (a table-level support; a block released onto another one is drawn sunk into it), the
+  background memory takes it there, and the later frames show it there in front of all
+  but the arm until the next grasp.
 
 Plain numpy + OpenCV; what the layer needs is what a robot has: the published frames, the
 background memory, the grasp point from FK and the rig calibration.
@@ -112,7 +113,8 @@ def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
         if found.sum() < MIN_PIXELS:
             continue
         mask[view] = found
-        cleared[view][found] = background[found]
+        edge = _grown(found) & region  # its blended edge pixels too
+        cleared[view][edge] = background[edge]
         colours.append(memory[view][found])
         _, depth = project_points(camera, grasp_point)
         sizes.append(float(np.sqrt(found.sum())) * float(depth) / camera.fx)
@@ -122,6 +124,14 @@ def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
     colour = np.median(np.concatenate(colours), axis=0).astype(np.uint8)
     size = float(np.clip(np.median(sizes), *SIZE_RANGE))
     return HeldObject(pixels, mask, anchor, float(grasp_point[2]), colour, size), cleared
+
+
+def _grown(mask: np.ndarray) -> np.ndarray:
+    """Return ``mask`` [..., H, W] bool grown by one pixel (8-neighbourhood)."""
+    kernel = np.ones((3, 3), np.uint8)
+    if mask.ndim == 2:
+        return cv2.dilate(mask.astype(np.uint8), kernel) > 0
+    return np.stack([_grown(m) for m in mask])
 
 
 def _shifted(image: np.ndarray, offset: np.ndarray) -> np.ndarray:
@@ -161,11 +171,7 @@ class HeldObjectLayer:
     def grasp(self, held: Optional[HeldObject]) -> None:
         """Start holding ``held`` (from :func:`find_held_object`; None: the grasp missed)."""
         self._held = held
-        self._shown = None if held is None else held.mask.copy()
-        self._resting = None
-
-    def end_chunk(self) -> None:
-        """Forget the object let go in this chunk (the next current frame shows it)."""
+        self._shown = None if held is None else _grown(held.mask)
         self._resting = None
 
     def draw(self, frame: np.ndarray, background: np.ndarray, arm: np.ndarray,
@@ -181,14 +187,15 @@ class HeldObjectLayer:
             cameras: each view's calibration at this frame.
             grasp_point: [3] the grasp point at this frame, m.
             released: the gripper opened at this frame: the object comes to rest below
-                the grasp point and nothing is held afterwards (the later frames of the
-                chunk show it there, until :meth:`end_chunk`).
+                the grasp point and nothing is held afterwards (the later frames show it
+                there, in front of all but the arm, until the next :meth:`grasp`: the
+                network would otherwise redraw it where the retreating hand uncovers it).
 
         """
         held = self._held
         drawn = np.zeros(frame.shape[:3], bool)
         if held is None:
-            if self._resting is not None:  # let go earlier in this chunk: it stays there
+            if self._resting is not None:  # let go earlier: it stays there
                 mask, pixels = self._resting
                 drawn = mask & ~arm
                 frame[drawn] = pixels[drawn]
@@ -219,8 +226,8 @@ class HeldObjectLayer:
                    centre: np.ndarray) -> np.ndarray:
         """Paint the held cube (edge ``size``, axis-aligned) into ``image``; return its mask."""
         half = self._held.size / 2.0
-        corners = centre + half * np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1)
-                                             for z in (-1, 1)], np.float64)
+        signs = np.array(np.meshgrid((-1, 1), (-1, 1), (-1, 1))).reshape(3, -1).T
+        corners = centre + half * signs.astype(np.float64)
         uv, depth = project_points(camera, corners)
         mask = np.zeros(image.shape[:2], np.uint8)
         if (depth > 1e-3).all():

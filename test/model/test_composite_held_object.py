@@ -1,0 +1,94 @@
+"""The held object as a layer of its own: found at the grasp point, carried, let go."""
+
+import numpy as np
+import pytest
+
+from ctrl_world_ros.model.composite.held_object import find_held_object, HeldObjectLayer
+from ctrl_world_ros.model.shipped import SIM_START
+from ctrl_world_ros.robot.arm_geometry import ArmRenderer
+from ctrl_world_ros.robot.camera import project_points
+from ctrl_world_ros.rollout.initial_observation import from_episode_bag
+
+TABLE = (180, 140, 100)
+BLOCK = (30, 80, 200)
+
+
+@pytest.fixture(scope='module')
+def scene():
+    """Return (rig, grasp point, flange pose) of the start frame's arm at the model size."""
+    start = from_episode_bag(SIM_START).resized(96, 160)
+    renderer = ArmRenderer()
+    flange = renderer.link_poses(start.joint_position[None])[0][renderer.flange_index]
+    return start.calibration, renderer.tcp_point(flange), flange
+
+
+def _table_with_block(rig, point, views=3, height=96, width=160):
+    """Return a plain table memory [V, H, W, 3] with a 3x3 block at ``point`` in fixed views."""
+    memory = np.empty((views, height, width, 3), np.uint8)
+    memory[:] = TABLE
+    painted = np.zeros((views, height, width), bool)
+    for view, camera in enumerate(rig.cameras):
+        if rig.on_flange[view]:
+            continue
+        u, v = np.round(project_points(camera, point)[0]).astype(int)
+        painted[view, v - 1:v + 2, u - 1:u + 2] = True
+    memory[painted] = BLOCK
+    return memory, painted
+
+
+def test_the_object_at_the_grasp_point_is_found_and_cleared_from_the_memory(scene):
+    rig, point, flange = scene
+    memory, painted = _table_with_block(rig, point)
+    valid = np.ones(memory.shape[:3], bool)
+    held, cleared = find_held_object(memory, valid, rig.at(flange), rig.on_flange, point)
+    assert held is not None
+    assert np.array_equal(held.mask, painted)
+    assert np.array_equal(held.colour, BLOCK)
+    assert held.rest_height == pytest.approx(point[2])
+    assert np.abs(cleared.astype(int) - TABLE).max() <= 2  # the table behind it, edges too
+    # nothing there (or nothing remembered there): the grasp missed
+    empty = np.empty_like(memory)
+    empty[:] = TABLE
+    assert find_held_object(empty, valid, rig.at(flange), rig.on_flange, point)[0] is None
+    unseen = find_held_object(memory, np.zeros_like(valid), rig.at(flange), rig.on_flange,
+                              point)
+    assert unseen[0] is None and unseen[1] is memory
+
+
+def test_a_held_object_moves_with_the_grasp_point_and_comes_to_rest_below_it(scene):
+    rig, point, flange = scene
+    memory, painted = _table_with_block(rig, point)
+    held, cleared = find_held_object(memory, np.ones(memory.shape[:3], bool),
+                                     rig.at(flange), rig.on_flange, point)
+    layer = HeldObjectLayer(rig.on_flange)
+    layer.grasp(held)
+    lifted = point + np.array([0.0, 0.0, 0.12])
+    lifted_flange = flange.copy()
+    lifted_flange[2, 3] += 0.12
+    frame = memory.copy()
+    no_arm = np.zeros(memory.shape[:3], bool)
+    drawn = layer.draw(frame, cleared, no_arm, rig.at(lifted_flange), lifted, released=False)
+    for view in (0, 1):
+        offset = np.round(project_points(rig.cameras[view], lifted)[0]
+                          - project_points(rig.cameras[view], point)[0]).astype(int)
+        assert np.abs(offset).max() >= 2  # the lift moves the object in this view
+        moved = np.roll(np.roll(painted[view], offset[1], axis=0), offset[0], axis=1)
+        assert np.array_equal(drawn[view], moved)
+        assert np.all(frame[view][moved] == BLOCK)
+        left = painted[view] & ~moved
+        assert np.array_equal(frame[view][left], cleared[view][left])  # where it was
+    assert drawn[2].any() and np.all(frame[2][drawn[2]] == BLOCK)  # the wrist's cube
+    # let go above where it was grasped: it rests where it was
+    frame = cleared.copy()
+    rest = layer.draw(frame, cleared, no_arm, rig.at(lifted_flange), lifted, released=True)
+    assert np.array_equal(rest[:2], painted[:2]) and not rest[2].any()
+    assert layer.held is None
+    later = cleared.copy()
+    assert np.array_equal(layer.draw(later, cleared, no_arm, rig.at(flange), point, False),
+                          rest)  # the later frames show it there, but for the arm
+    assert np.all(later[rest] == BLOCK)
+    arm = np.zeros_like(no_arm)
+    arm[0][rest[0]] = True
+    assert not layer.draw(cleared.copy(), cleared, arm, rig.at(flange), point, False)[0].any()
+    layer.grasp(None)  # a new grasp (here a missed one) forgets it
+    assert not layer.draw(cleared.copy(), cleared, no_arm, rig.at(flange), point, False).any()
