@@ -107,3 +107,60 @@ def test_the_memory_under_the_grasp_point_follows_the_gripper(engine, start, gra
     if grasp_memory:
         assert seen_open[forgotten].all()  # on release: taken from the release frame
         assert np.array_equal(background[forgotten], frames[2][forgotten])  # 0.4 -> 0.2
+
+
+def test_a_held_object_leaves_with_the_hand_and_stays_where_it_is_let_go(start):
+    from dataclasses import replace
+    from ctrl_world_ros.model.composite.config import get_composite_config
+    from ctrl_world_ros.robot.arm_geometry import ArmRenderer
+    from ctrl_world_ros.robot.camera import project_points
+    from ctrl_world_ros.rollout.composite_predictor import CompositePredictor
+    torch.manual_seed(0)
+    model = CompositeWorldModel(replace(get_composite_config('composite_tiny'), view_height=96,
+                                        view_width=160, held_object=True)).eval()
+    small = start.resized(96, 160)
+    renderer = ArmRenderer()
+    rig = small.calibration
+
+    def grasp_pixels(joints, height=None):
+        flange = renderer.link_poses(joints[None])[0][renderer.flange_index]
+        point = renderer.tcp_point(flange)
+        if height is not None:
+            point[2] = height
+        return [np.round(project_points(rig.cameras[view], point)[0]).astype(int)
+                for view in (0, 1)], point
+
+    block = (30, 80, 200)
+    images = small.images.copy()
+    (pixels, grasp_point) = grasp_pixels(small.joint_position)
+    for view, (u, v) in enumerate(pixels):
+        images[view, v - 1:v + 2, u - 1:u + 2] = block
+    predictor = CompositePredictor(model, 1)
+    elsewhere = small.joint_position + np.array([1.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    predictor.reset(images, elsewhere, rig)  # the memory saw the block then
+    still = np.repeat(small.joint_position[None], 6, axis=0)
+    poses = np.zeros((6, 7))
+
+    def chunk(current, joints, grippers):
+        return predictor.predict(current, joints, np.asarray(grippers, float), poses,
+                                 torch.Generator().manual_seed(0), valid_frames=5)
+
+    frames = chunk(images, still, [0.0, 0.1, 0.2, 0.4, 0.5, 0.5])  # close on it
+    lifted = small.joint_position + np.array([0.0, -0.25, 0.0, 0.0, 0.0, 0.0, 0.0])
+    lift = small.joint_position + np.linspace(0.0, 1.0, 6)[:, None] * (lifted - still[0])
+    frames = chunk(frames[-1], lift, [0.5] * 6)
+    moved, lifted_point = grasp_pixels(lifted)
+    assert np.linalg.norm(lifted_point - grasp_point) > 0.05
+    for view, ((u, v), (u0, v0)) in enumerate(zip(moved, pixels)):
+        assert np.abs(np.array([u - u0, v - v0])).max() >= 3
+        assert np.all(frames[-1][view, v, u] == block)  # it went with the hand
+    background, _ = predictor.memory
+    for view, (u, v) in enumerate(pixels):
+        assert not np.any(np.all(background[view, v - 1:v + 2, u - 1:u + 2] == block, -1))
+    opening = [0.5, 0.3, 0.1, 0.0, 0.0, 0.0]
+    frames = chunk(frames[-1], np.repeat(lifted[None], 6, axis=0), opening)  # let go
+    rest, _ = grasp_pixels(lifted, height=grasp_point[2])
+    background, seen = predictor.memory
+    for view, (u, v) in enumerate(rest):
+        assert seen[view, v, u] and np.all(background[view, v, u] == block)
+        assert np.all(frames[1][view, v, u] == block)  # the frame it is let go in
