@@ -11,8 +11,9 @@ episodes alike), :func:`locate_target` turns a :class:`ParsedInstruction` with a
   larger / smaller apparent size (:func:`apparent_sizes`).
 
 Both need two or more blocks among the candidates. :func:`match_blocks` tracks blocks
-from one frame to a later one (the assignment with the least total displacement), e.g.
-the larger red block from the first frame of an episode to its final frame.
+from one frame to a later one (the assignment that leaves the most blocks in place, then
+the least total displacement), e.g. the larger red block from the first frame of an
+episode to its final frame.
 
 Units: metres in the robot base frame; images RGB uint8 [H, W, 3].
 """
@@ -146,13 +147,19 @@ def locate_target(perception: Perception, observation: PolicyObservation,
     return resolve_target(parsed, find_blocks(perception, observation, colors, masks))
 
 
+STILL_TOLERANCE = 0.03
+"""Displacement up to which :func:`match_blocks` takes a block as where it was, m."""
+
+
 def match_blocks(starts: Sequence[np.ndarray],
                  ends: Sequence[np.ndarray]) -> List[Optional[int]]:
     """Return for each start position [2+] the index of its end position, or None.
 
     The one-to-one assignment of as many starts as there are ends (or the reverse)
-    with the least total xy distance: when one block moved and the others stayed, it
-    is the true one (triangle inequality).
+    that leaves the most blocks where they were (within :data:`STILL_TOLERANCE`), of
+    those the one with the least total xy distance. When one block moved and the others
+    stayed, the least total distance alone is the true one too (triangle inequality), but
+    only by a margin that vanishes when a still block lies on the moved one's path.
     """
     starts = [np.asarray(s, dtype=np.float64)[:2] for s in starts]
     ends = [np.asarray(e, dtype=np.float64)[:2] for e in ends]
@@ -160,8 +167,9 @@ def match_blocks(starts: Sequence[np.ndarray],
     best: Optional[tuple] = None
     for chosen in itertools.combinations(range(len(starts)), count):
         for order in itertools.permutations(range(len(ends)), count):
-            cost = sum(float(np.linalg.norm(starts[s] - ends[e]))
-                       for s, e in zip(chosen, order))
+            distances = [float(np.linalg.norm(starts[s] - ends[e]))
+                         for s, e in zip(chosen, order)]
+            cost = (-sum(d <= STILL_TOLERANCE for d in distances), sum(distances))
             if best is None or cost < best[0]:
                 best = (cost, dict(zip(chosen, order)))
     mapping = best[1] if best is not None else {}

@@ -120,3 +120,11 @@ def test_match_blocks_least_total_displacement():
     assert match_blocks(starts, [np.array([0.5, -0.1])]) == [None, 0]
     assert match_blocks(starts, []) == [None, None]
     assert match_blocks(starts[:1], [np.array([0.4, 0.0]), np.array([0.5, 0.11])]) == [1]
+
+
+def test_match_blocks_keeps_a_still_block_on_the_moved_ones_path_in_place():
+    starts = [np.array([0.5, 0.1]), np.array([0.5, 0.0])]
+    # The first block went past the second one (noisy positions): by total distance
+    # alone the swap (0.095 + 0.101) would beat the truth (0.201 + 0.005).
+    ends = [np.array([0.5, -0.101]), np.array([0.5, 0.005])]
+    assert match_blocks(starts, ends) == [0, 1]
