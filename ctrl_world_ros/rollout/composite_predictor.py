@@ -24,9 +24,10 @@ import numpy as np
 import torch
 
 from ctrl_world_ros.model.cancellation import StopCheck
-from ctrl_world_ros.model.composite.geometry import GeometryBuilder
+from ctrl_world_ros.model.composite.geometry import ChunkGeometry, GeometryBuilder
 from ctrl_world_ros.model.composite.held_object import find_held_object, HeldObjectLayer
-from ctrl_world_ros.model.composite.model import CompositeWorldModel, unstack_views
+from ctrl_world_ros.model.composite.model import (
+    CompositeWorldModel, unstack_views, warp_views)
 from ctrl_world_ros.robot.arm_geometry import ArmRenderer
 from ctrl_world_ros.robot.camera import RigCalibration
 from ctrl_world_ros.robot.description import RobotDescription
@@ -140,8 +141,7 @@ class CompositePredictor:
                 kept = kept | made[:valid_frames]
             if self._layer is not None:
                 kept = kept | self._draw_held(images[:valid_frames], link_poses[1:],
-                                              np.asarray(grippers, np.float64),
-                                              geometry.arm_future > 0.5)
+                                              np.asarray(grippers, np.float64), geometry)
             self._remember(images[:valid_frames], kept)
             if self._grasp_memory and self._layer is None:
                 self._follow_gripper(images[:valid_frames], geometry.carry_future,
@@ -149,17 +149,19 @@ class CompositePredictor:
         return images
 
     def _draw_held(self, frames: np.ndarray, link_poses: np.ndarray, grippers: np.ndarray,
-                   arm: np.ndarray) -> np.ndarray:
+                   geometry: ChunkGeometry) -> np.ndarray:
         """Draw the held object into a chunk's frames in place; return where [N, V, H, W].
 
         ``frames`` [N, V, H, W, 3] are the published frames, ``link_poses`` [F >= N, L, 4,
-        4] theirs, ``grippers`` [N + 1] the gripper now and at them, ``arm`` [F, V, H, W]
-        the arm in them. The object is looked for in the memory where the gripper closes
-        and written into it where the gripper opens
+        4] theirs, ``grippers`` [N + 1] the gripper now and at them, ``geometry`` the
+        chunk's. The object is looked for in the memory where the gripper closes and
+        written into it where the gripper opens; a flange camera then shows the first
+        frame's static world where the object was
         (:mod:`~ctrl_world_ros.model.composite.held_object`).
         """
         renderer = self._builder.renderer
         shown = np.zeros(frames.shape[:4], bool)
+        arm = geometry.arm_future > 0.5
         for index, frame in enumerate(frames):
             flange = link_poses[index][renderer.flange_index]
             cameras = self._rig.at(flange)
@@ -174,6 +176,11 @@ class CompositePredictor:
                 self._layer.grasp(held)
             released = self._layer.held is not None and after < GRIPPER_ACTS
             filled = np.where(self._valid[..., None], self._background, frame)
+            if released and geometry.reference_homography is not None:
+                static = warp_views(self._first, geometry.reference_homography[index])
+                seen = geometry.reference_static_valid[index] > 0.5
+                flange_view = np.array(self._rig.on_flange)[:, None, None] & seen
+                filled = np.where(flange_view[..., None], static, filled)
             shown[index] = self._layer.draw(frame, filled, arm[index], cameras, point,
                                             released)
             if released:

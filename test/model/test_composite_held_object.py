@@ -79,9 +79,12 @@ def test_a_held_object_moves_with_the_grasp_point_and_comes_to_rest_below_it(sce
         assert np.array_equal(frame[view][left], cleared[view][left])  # where it was
     assert drawn[2].any() and np.all(frame[2][drawn[2]] == BLOCK)  # the wrist's cube
     # let go above where it was grasped: it rests where it was
+    cube = drawn[2]
     frame = cleared.copy()
+    frame[2][cube] = BLOCK
     rest = layer.draw(frame, cleared, no_arm, rig.at(lifted_flange), lifted, released=True)
     assert np.array_equal(rest[:2], painted[:2]) and not rest[2].any()
+    assert np.array_equal(frame[2], cleared[2])  # the wrist sees what is below the fingers
     assert layer.held is None
     later = cleared.copy()
     assert np.array_equal(layer.draw(later, cleared, no_arm, rig.at(flange), point, False),

@@ -182,7 +182,8 @@ class HeldObjectLayer:
         Args:
             frame: [V, H, W, 3] uint8 a published frame (changed in place).
             background: [V, H, W, 3] uint8 the background where the object was drawn
-                before (the memory).
+                before (fixed views: the memory; a flange view: the static world seen
+                from there, taken where the cube was when it is let go).
             arm: [V, H, W] bool the arm in this frame (not painted over by the background).
             cameras: each view's calibration at this frame.
             grasp_point: [3] the grasp point at this frame, m.
@@ -205,7 +206,9 @@ class HeldObjectLayer:
                  else grasp_point)
         for view in range(frame.shape[0]):
             if self._on_flange[view]:
-                if not released:
+                if released:  # what the camera sees below the fingers without it
+                    frame[view][self._shown[view]] = background[view][self._shown[view]]
+                else:
                     drawn[view] = self._draw_cube(frame[view], cameras[view], grasp_point)
                 continue
             leave = self._shown[view] & ~arm[view]

@@ -124,7 +124,7 @@ def unstack_views(stacked: torch.Tensor, num_views: int) -> np.ndarray:
     return pixels.movedim(-4, -1).cpu().numpy()
 
 
-def _warp(images: np.ndarray, homography: np.ndarray) -> np.ndarray:
+def warp_views(images: np.ndarray, homography: np.ndarray) -> np.ndarray:
     """Warp views [V, H, W, 3] uint8 by per-view H [V, 3, 3] (target -> source pixels)."""
     import cv2
 
@@ -297,9 +297,9 @@ class CompositeWorldModel(nn.Module):
                 continue
             first = (reference[b] if cfg.reference_frame and reference is not None
                      and geo.reference_source is not None else None)
-            statics.append(np.stack([_warp(current[b], geo.homography[f])
+            statics.append(np.stack([warp_views(current[b], geo.homography[f])
                                      for f in range(frames)]))
-            carrieds.append(np.stack([_warp(current[b], _translation(geo.shift[f]))
+            carrieds.append(np.stack([warp_views(current[b], _translation(geo.shift[f]))
                                       for f in range(frames)]))
             arm_valids.append(geo.arm_valid)
             if cfg.use_arm_warp:
@@ -361,7 +361,7 @@ class CompositeWorldModel(nn.Module):
         for f in range(statics.shape[0]):
             seen = geo.reference_static_valid[f] > 0.5
             if seen.any():
-                warped = _warp(first, geo.reference_homography[f])
+                warped = warp_views(first, geo.reference_homography[f])
                 np.copyto(statics[f], warped, where=seen[..., None])
             if arms is not None:
                 np.copyto(arms[f], _remap(first, geo.reference_source[f],
