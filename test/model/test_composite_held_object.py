@@ -78,6 +78,15 @@ def test_a_held_object_moves_with_the_grasp_point_and_comes_to_rest_below_it(sce
         left = painted[view] & ~moved
         assert np.array_equal(frame[view][left], cleared[view][left])  # where it was
     assert drawn[2].any() and np.all(frame[2][drawn[2]] == BLOCK)  # the wrist's cube
+    # what the arm covered when the object left is cleared once the arm is gone
+    layer.grasp(held)
+    covering = np.zeros_like(no_arm)
+    covering[0] = painted[0]
+    frame = memory.copy()
+    layer.draw(frame, cleared, covering, rig.at(lifted_flange), lifted, released=False)
+    assert np.all(frame[0][painted[0] & ~drawn[0]] == BLOCK)  # behind the arm: untouched
+    layer.draw(frame, cleared, no_arm, rig.at(lifted_flange), lifted, released=False)
+    assert np.array_equal(frame[0][painted[0] & ~drawn[0]], cleared[0][painted[0] & ~drawn[0]])
     # let go above where it was grasped: it rests where it was
     cube = drawn[2]
     frame = cleared.copy()

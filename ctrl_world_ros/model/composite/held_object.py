@@ -158,9 +158,10 @@ class HeldObjectLayer:
 
     def __init__(self, on_flange: Sequence[bool]) -> None:
         """Start with nothing held."""
-        self._on_flange = tuple(bool(v) for v in on_flange)
+        self._on_flange = np.array([bool(v) for v in on_flange])
         self._held: Optional[HeldObject] = None
         self._shown: Optional[np.ndarray] = None  # [V, H, W] where it was drawn last
+        self._stale: Optional[np.ndarray] = None  # [V, H, W] drawn before, behind the arm
         self._resting: Optional[Tuple[np.ndarray, np.ndarray]] = None  # mask, pixels
 
     @property
@@ -179,6 +180,10 @@ class HeldObjectLayer:
              released: bool) -> np.ndarray:
         """Draw the held object into ``frame`` in place; return where it is [V, H, W] bool.
 
+        Where a fixed view showed it before (where it was grasped, where it was drawn in
+        the frames since) the background takes its place as soon as the arm does not
+        cover the pixel.
+
         Args:
             frame: [V, H, W, 3] uint8 a published frame (changed in place).
             background: [V, H, W, 3] uint8 the background where the object was drawn
@@ -195,34 +200,46 @@ class HeldObjectLayer:
         """
         held = self._held
         drawn = np.zeros(frame.shape[:3], bool)
-        if held is None:
-            if self._resting is not None:  # let go earlier: it stays there
-                mask, pixels = self._resting
-                drawn = mask & ~arm
-                frame[drawn] = pixels[drawn]
-            return drawn
-        grasp_point = np.asarray(grasp_point, np.float64)
-        point = (np.array([grasp_point[0], grasp_point[1], held.rest_height]) if released
-                 else grasp_point)
-        for view in range(frame.shape[0]):
-            if self._on_flange[view]:
-                if released:  # what the camera sees below the fingers without it
-                    frame[view][self._shown[view]] = background[view][self._shown[view]]
-                else:
-                    drawn[view] = self._draw_cube(frame[view], cameras[view], grasp_point)
-                continue
-            leave = self._shown[view] & ~arm[view]
-            frame[view][leave] = background[view][leave]
-            offset = project_points(cameras[view], point)[0] - held.anchor[view]
-            drawn[view] = _shifted(held.mask[view], offset)
-            pixels = _shifted(held.pixels[view], offset)
-            frame[view][drawn[view]] = pixels[drawn[view]]
-        if released:
-            self._resting = (drawn.copy(), np.where(drawn[..., None], frame, 0))
-            self._held = None
-            self._shown = None
+        if held is not None:
+            grasp_point = np.asarray(grasp_point, np.float64)
+            point = (np.array([grasp_point[0], grasp_point[1], held.rest_height])
+                     if released else grasp_point)
+            for view in range(frame.shape[0]):
+                if self._on_flange[view]:
+                    if released:  # what the camera sees below the fingers without it
+                        cube = self._shown[view]
+                        frame[view][cube] = background[view][cube]
+                    else:
+                        drawn[view] = self._draw_cube(frame[view], cameras[view],
+                                                      grasp_point)
+                    continue
+                offset = project_points(cameras[view], point)[0] - held.anchor[view]
+                drawn[view] = _shifted(held.mask[view], offset)
+            stale = self._shown & ~self._on_flange[:, None, None]
+        elif self._resting is not None:  # let go earlier: it stays there
+            drawn = self._resting[0] & ~arm
+            stale = np.zeros_like(drawn)
         else:
+            return drawn
+        if self._stale is not None:
+            stale |= self._stale
+        stale &= ~drawn
+        leave = stale & ~arm
+        frame[leave] = background[leave]
+        self._stale = stale & arm if (stale & arm).any() else None
+        if held is not None:
+            for view in np.flatnonzero(~self._on_flange):
+                offset = np.round(project_points(cameras[view], point)[0]
+                                  - held.anchor[view])
+                pixels = _shifted(held.pixels[view], offset)
+                frame[view][drawn[view]] = pixels[drawn[view]]
             self._shown = drawn
+            if released:
+                self._resting = (drawn.copy(), np.where(drawn[..., None], frame, 0))
+                self._held = None
+                self._shown = None
+        else:
+            frame[drawn] = self._resting[1][drawn]
         return drawn
 
     def _draw_cube(self, image: np.ndarray, camera: CameraCalibration,
