@@ -176,16 +176,17 @@ class CompositePredictor:
                 self._layer.grasp(held)
             released = self._layer.held is not None and after < GRIPPER_ACTS
             filled = np.where(self._valid[..., None], self._background, frame)
-            if released and geometry.reference_homography is not None:
+            if geometry.reference_homography is not None:
                 static = warp_views(self._first, geometry.reference_homography[index])
                 seen = geometry.reference_static_valid[index] > 0.5
                 flange_view = np.array(self._rig.on_flange)[:, None, None] & seen
                 filled = np.where(flange_view[..., None], static, filled)
             shown[index] = self._layer.draw(frame, filled, arm[index], cameras, point,
-                                            released)
+                                            released, geometry.shift[index])
             if released:
                 self._background[shown[index]] = frame[shown[index]]
                 self._valid |= shown[index]
+        self._layer.end_chunk()
         return shown
 
     def _follow_gripper(self, frames: np.ndarray, carry: np.ndarray,

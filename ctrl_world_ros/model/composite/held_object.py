@@ -160,8 +160,11 @@ class HeldObjectLayer:
         """Start with nothing held."""
         self._on_flange = np.array([bool(v) for v in on_flange])
         self._held: Optional[HeldObject] = None
-        self._shown: Optional[np.ndarray] = None  # [V, H, W] where it was drawn last
-        self._stale: Optional[np.ndarray] = None  # [V, H, W] drawn before, behind the arm
+        self._cube: Optional[np.ndarray] = None  # [V, H, W] the flange views' cube, last
+        self._cube_chunks = 0  # chunks in which a let-go cube is still cleared
+        self._origin: Optional[np.ndarray] = None  # [V, H, W] where the chunk's current
+        # frame may show it (its last drawing, and what the arm hid of earlier ones)
+        self._last: Optional[np.ndarray] = None  # the same for the next chunk
         self._resting: Optional[Tuple[np.ndarray, np.ndarray]] = None  # mask, pixels
 
     @property
@@ -172,23 +175,34 @@ class HeldObjectLayer:
     def grasp(self, held: Optional[HeldObject]) -> None:
         """Start holding ``held`` (from :func:`find_held_object`; None: the grasp missed)."""
         self._held = held
-        self._shown = None if held is None else _grown(held.mask)
         self._resting = None
+        self._cube = None
+        self._origin = None if held is None else _grown(held.mask)
+        self._last = self._origin
+
+    def end_chunk(self) -> None:
+        """Start the next chunk: its current frame is the last frame drawn."""
+        self._origin = self._last
+        self._cube_chunks = max(0, self._cube_chunks - 1)
+        if not self._cube_chunks:
+            self._cube = None
 
     def draw(self, frame: np.ndarray, background: np.ndarray, arm: np.ndarray,
              cameras: Sequence[CameraCalibration], grasp_point: np.ndarray,
-             released: bool) -> np.ndarray:
+             released: bool, shift: Optional[np.ndarray] = None) -> np.ndarray:
         """Draw the held object into ``frame`` in place; return where it is [V, H, W] bool.
 
-        Where a fixed view showed it before (where it was grasped, where it was drawn in
-        the frames since) the background takes its place as soon as the arm does not
-        cover the pixel.
+        Each frame of a chunk is predicted from the chunk's current frame, so a fixed view
+        may show the object where the current frame does (copied) and moved from there
+        with the grasp point (``shift``, the carried candidate): those pixels take the
+        background wherever the arm does not cover them.
 
         Args:
             frame: [V, H, W, 3] uint8 a published frame (changed in place).
             background: [V, H, W, 3] uint8 the background where the object was drawn
                 before (fixed views: the memory; a flange view: the static world seen
-                from there, taken where the cube was when it is let go).
+                from there, taken where the cube was from the frame it is let go in to
+                the end of the next chunk).
             arm: [V, H, W] bool the arm in this frame (not painted over by the background).
             cameras: each view's calibration at this frame.
             grasp_point: [3] the grasp point at this frame, m.
@@ -196,50 +210,56 @@ class HeldObjectLayer:
                 the grasp point and nothing is held afterwards (the later frames show it
                 there, in front of all but the arm, until the next :meth:`grasp`: the
                 network would otherwise redraw it where the retreating hand uncovers it).
+            shift: [V, 2] the grasp point's pixel motion (u, v) from the chunk's current
+                frame to this one (None: none).
 
         """
         held = self._held
         drawn = np.zeros(frame.shape[:3], bool)
+        fixed = ~self._on_flange
         if held is not None:
             grasp_point = np.asarray(grasp_point, np.float64)
             point = (np.array([grasp_point[0], grasp_point[1], held.rest_height])
                      if released else grasp_point)
-            for view in range(frame.shape[0]):
-                if self._on_flange[view]:
-                    if released:  # what the camera sees below the fingers without it
-                        cube = self._shown[view]
-                        frame[view][cube] = background[view][cube]
-                    else:
-                        drawn[view] = self._draw_cube(frame[view], cameras[view],
-                                                      grasp_point)
-                    continue
-                offset = project_points(cameras[view], point)[0] - held.anchor[view]
+            offsets = {view: project_points(cameras[view], point)[0] - held.anchor[view]
+                       for view in np.flatnonzero(fixed)}
+            for view, offset in offsets.items():
                 drawn[view] = _shifted(held.mask[view], offset)
-            stale = self._shown & ~self._on_flange[:, None, None]
         elif self._resting is not None:  # let go earlier: it stays there
             drawn = self._resting[0] & ~arm
-            stale = np.zeros_like(drawn)
-        else:
+        elif self._origin is None:
             return drawn
-        if self._stale is not None:
-            stale |= self._stale
-        stale &= ~drawn
-        leave = stale & ~arm
-        frame[leave] = background[leave]
-        self._stale = stale & arm if (stale & arm).any() else None
-        if held is not None:
-            for view in np.flatnonzero(~self._on_flange):
-                offset = np.round(project_points(cameras[view], point)[0]
-                                  - held.anchor[view])
-                pixels = _shifted(held.pixels[view], offset)
-                frame[view][drawn[view]] = pixels[drawn[view]]
-            self._shown = drawn
-            if released:
-                self._resting = (drawn.copy(), np.where(drawn[..., None], frame, 0))
-                self._held = None
-                self._shown = None
+        if self._origin is not None:
+            stale = self._origin.copy()
+            for view in np.flatnonzero(fixed):
+                if shift is not None:
+                    stale[view] |= _shifted(self._origin[view], shift[view])
+            stale &= fixed[:, None, None] & ~drawn
+            leave = stale & ~arm
+            frame[leave] = background[leave]
+            self._last = drawn | (stale & arm)
         else:
+            self._last = drawn.copy()
+        if held is None:
             frame[drawn] = self._resting[1][drawn]
+            if self._cube is not None:  # the flange camera's copies of the cube
+                frame[self._cube] = background[self._cube]
+            return drawn
+        for view in np.flatnonzero(self._on_flange):
+            if released:  # what the camera sees below the fingers without it
+                if self._cube is not None:
+                    frame[view][self._cube[view]] = background[view][self._cube[view]]
+            else:
+                drawn[view] = self._draw_cube(frame[view], cameras[view], grasp_point)
+        for view, offset in offsets.items():
+            pixels = _shifted(held.pixels[view], offset)
+            frame[view][drawn[view]] = pixels[drawn[view]]
+        if released:
+            self._resting = (drawn.copy(), np.where(drawn[..., None], frame, 0))
+            self._held = None
+            self._cube_chunks = 2  # this chunk's frames and the next chunk's
+        else:
+            self._cube = drawn & self._on_flange[:, None, None]
         return drawn
 
     def _draw_cube(self, image: np.ndarray, camera: CameraCalibration,
