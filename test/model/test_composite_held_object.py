@@ -104,3 +104,17 @@ def test_a_held_object_moves_with_the_grasp_point_and_comes_to_rest_below_it(sce
     assert not layer.draw(cleared.copy(), cleared, arm, rig.at(flange), point, False)[0].any()
     layer.grasp(None)  # a new grasp (here a missed one) forgets it
     assert not layer.draw(cleared.copy(), cleared, no_arm, rig.at(flange), point, False).any()
+
+
+def test_the_whole_object_is_found_but_not_what_touches_it(scene):
+    rig, point, flange = scene
+    memory, _ = _table_with_block(rig, point)
+    u, v = np.round(project_points(rig.cameras[0], point)[0]).astype(int)
+    bar = np.zeros(memory.shape[1:3], bool)
+    bar[v - 5:v + 2, u - 1:u + 2] = True  # reaches beyond the search disk
+    memory[0][bar] = BLOCK
+    memory[0][v - 5:v + 2, u + 2:u + 6] = (235, 235, 235)  # a white bowl right beside it
+    held, cleared = find_held_object(memory, np.ones(memory.shape[:3], bool),
+                                     rig.at(flange), rig.on_flange, point)
+    assert np.array_equal(held.mask[0], bar)
+    assert np.all(cleared[0][v - 5:v + 2, u + 3:u + 6] == 235)  # the bowl stays

@@ -6,9 +6,10 @@ from before the grasp, and once the hand has gone the current frame holds them o
 change gate. Here the robot's own knowledge moves it:
 
 * at the frame the gripper closes (:func:`find_held_object`): in each fixed view, the
-  background memory's pixels within :data:`SEARCH_RADIUS` of the grasp point's projection
-  that differ from the memory inpainted there from its surroundings are the object (none:
-  the grasp missed, nothing is held);
+  background memory's pixels that differ from the memory inpainted there from its
+  surroundings, connected to such pixels within :data:`SEARCH_RADIUS` of the grasp
+  point's projection and nearer their median colour than the background's, are the
+  object (none: the grasp missed, nothing is held);
 * while it is held (:meth:`HeldObjectLayer.draw`): a fixed view shows it moved with the
   grasp point's projection, and where it was the background takes its place; a camera on
   the flange shows a cube of the object's size and median colour at the grasp point;
@@ -31,6 +32,9 @@ from ctrl_world_ros.robot.camera import CameraCalibration, project_points
 
 SEARCH_RADIUS = 0.035
 """Radius around the grasp point where the held object is looked for, m."""
+
+EXTENT = 2.0
+"""How far (in search radii) the pixels of an object found there may reach."""
 
 COLOUR_THRESHOLD = 40.0
 """RGB distance (0-255 scale) from the inpainted background above which a pixel is object."""
@@ -69,6 +73,13 @@ def _disk(shape: Tuple[int, int], centre: np.ndarray, radius: float) -> np.ndarr
     return (cols - centre[0]) ** 2 + (rows - centre[1]) ** 2 <= radius ** 2
 
 
+def _touching(mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """Return the 8-connected parts of ``mask`` [H, W] bool that overlap ``seeds``."""
+    count, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    hit = np.unique(labels[seeds & mask])
+    return np.isin(labels, hit[hit > 0])
+
+
 def _radius_pixels(camera: CameraCalibration, point: np.ndarray, radius: float) -> float:
     _, depth = project_points(camera, point)
     return float(camera.fx * radius / max(float(depth), 1e-3))
@@ -103,13 +114,20 @@ def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
         camera = cameras[view]
         anchor[view] = project_points(camera, grasp_point)[0]
         radius = _radius_pixels(camera, grasp_point, SEARCH_RADIUS)
-        region = _disk((height, width), anchor[view], radius) & memory_valid[view]
-        if region.sum() < MIN_PIXELS:
+        seeds = _disk((height, width), anchor[view], radius) & memory_valid[view]
+        region = _disk((height, width), anchor[view], EXTENT * radius) & memory_valid[view]
+        if seeds.sum() < MIN_PIXELS:
             continue
         background = cv2.inpaint(memory[view], region.astype(np.uint8), 3, cv2.INPAINT_TELEA)
         distance = np.linalg.norm(memory[view].astype(np.float32)
                                   - background.astype(np.float32), axis=-1)
-        found = region & (distance > COLOUR_THRESHOLD)
+        differs = region & (distance > COLOUR_THRESHOLD)
+        if (differs & seeds).sum() < MIN_PIXELS:
+            continue
+        pixels = memory[view].astype(np.float32)
+        median = np.median(pixels[differs & seeds], axis=0)
+        alike = np.linalg.norm(pixels - median, axis=-1) < distance  # nearer it than the table
+        found = _touching(differs & alike, seeds)
         if found.sum() < MIN_PIXELS:
             continue
         mask[view] = found
