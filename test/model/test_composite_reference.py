@@ -96,7 +96,7 @@ def test_a_negative_generated_offset_hands_the_pixels_to_the_shown_candidates(
     geometry = _geometry(start, start.joint_position, start.joint_position + MOVED)
     generated = []
     for offset in (0.0, -20.0):
-        model = tiny_model(generated_logit_offset=offset)
+        model = tiny_model(generated_logit_offset=offset, geometry_rules=False)
         inputs = _prepare(model, start, geometry, start.images, start.images)
         frames, weight = model.sample(inputs, 1, torch.Generator().manual_seed(0),
                                       return_generated=True)

@@ -93,6 +93,22 @@ def test_old_configs_load_without_the_rules():
     data = CompositeConfig().to_dict()
     del data['geometry_rules']
     assert CompositeConfig.from_dict(data).geometry_rules is False
-    assert get_composite_config('default_geometry_rules').geometry_rules is True
+    assert CompositeConfig().geometry_rules is True
+    assert get_composite_config('default_no_geometry_rules').geometry_rules is False
     with pytest.raises(ValueError, match='geometry_rules'):
         CompositeConfig(geometry_rules=1)
+
+
+def test_training_fits_the_network_mixture_everywhere(start, tiny_model):
+    geometry = _geometry(start, start.joint_position + MOVED)
+    target = torch.zeros((1, 1, 3, 3 * 32, 64))
+    losses = []
+    for rules in (True, False):
+        model = tiny_model(geometry_rules=rules)
+        inputs = model.prepare(start.images[None], [geometry], start.images[None],
+                               np.ones((1,) + start.images.shape[:3], bool), np.zeros((1, 7)),
+                               np.zeros((1, 1, 7)), reference=start.images[None])
+        assert (inputs.forced is not None) == rules
+        losses.append(model.training_loss(inputs, target,
+                                          torch.Generator().manual_seed(0)).item())
+    assert losses[0] == losses[1]  # the rules are for sampling only

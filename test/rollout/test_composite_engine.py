@@ -91,7 +91,9 @@ def test_the_memory_under_the_grasp_point_follows_the_gripper(engine, start, gra
     from ctrl_world_ros.rollout.composite_predictor import CompositePredictor
     config = engine.model.config
     small = start.resized(config.view_height, config.view_width)
-    predictor = CompositePredictor(engine.model, 1, grasp_memory=grasp_memory)
+    from dataclasses import replace
+    model = CompositeWorldModel(replace(engine.model.config, held_object=False)).eval()
+    predictor = CompositePredictor(model, 1, grasp_memory=grasp_memory)
     # The episode started with the hand elsewhere: the memory saw the grasp region then.
     elsewhere = small.joint_position + np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     predictor.reset(small.images, elsewhere, small.calibration)

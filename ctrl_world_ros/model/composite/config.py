@@ -83,8 +83,9 @@ class CompositeConfig:
         geometry_rules: where the robot's geometry decides a fixed camera's pixel it takes
             that candidate alone (:mod:`~ctrl_world_ros.model.composite.rules`: the arm's
             pixels the arm candidate, the pixels the arm leaves the memory, the carry
-            region while the gripper is closed the carried candidate; sampling and
-            training alike); the network decides the rest.
+            region while the gripper is closed the carried candidate; sampling only:
+            training fits the network's own mixture everywhere); the network decides
+            the rest.
         held_object: in imagination the object the gripper closes on is a layer of its
             own (:mod:`~ctrl_world_ros.model.composite.held_object`: found in the
             background memory at the grasp point, drawn moved with it into every published
@@ -124,8 +125,8 @@ class CompositeConfig:
     generated_logit_offset: float = -5.0
     remember_generated: bool = True
     fill_unseen_links: bool = False
-    geometry_rules: bool = False
-    held_object: bool = False
+    geometry_rules: bool = True
+    held_object: bool = True
     pose_low: Tuple[float, ...] = (0.2, -0.6, -0.05, -math.pi, -math.pi, -math.pi, 0.0)
     pose_high: Tuple[float, ...] = (0.9, 0.6, 0.8, math.pi, math.pi, math.pi, 1.0)
 
@@ -241,8 +242,8 @@ _REGISTRY: Mapping[str, Callable[[], CompositeConfig]] = types.MappingProxyType(
                                             reference_frame=False),
     'default_no_generated_offset': _ablation('default_no_generated_offset',
                                              generated_logit_offset=0.0),
-    'default_geometry_rules': _ablation('default_geometry_rules', geometry_rules=True),
-    'default_held_object': _ablation('default_held_object', held_object=True),
+    'default_no_geometry_rules': _ablation('default_no_geometry_rules', geometry_rules=False),
+    'default_no_held_object': _ablation('default_no_held_object', held_object=False),
 })
 
 

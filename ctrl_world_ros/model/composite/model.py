@@ -30,7 +30,7 @@ of stacked views). Sampling is a few Euler steps of the EDM ODE (Karras sigmas) 
 same initial noise for every frame of a chunk.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 from typing import Optional, Sequence, Union
 
@@ -317,7 +317,8 @@ class CompositeWorldModel(nn.Module):
                 offered[b] = True
             if cfg.geometry_rules:
                 forced.append(forced_candidates(
-                    geo, arm_valids[-1], offered[b], cfg.candidates, cfg.change_dilation,
+                    geo, arm_valids[-1], offered[b] & cfg.use_memory, cfg.candidates,
+                    cfg.change_dilation,
                     current_pose[b, 6], future_poses[b, :, 6], cfg.use_carried,
                     geo.hand_link))
 
@@ -469,7 +470,8 @@ class CompositeWorldModel(nn.Module):
         """Return the EDM loss (scalar) on the change region of target frames [B, F, 3, VH, W].
 
         ``ln(sigma) ~ N(train_p_mean, train_p_std^2)`` per chunk; the squared error of the
-        composite x0 inside the change gate, weighted by ``(s^2 + sd^2) / (s sd)^2``
+        composite x0 (the network's mixture everywhere: the geometry rules are for
+        sampling) inside the change gate, weighted by ``(s^2 + sd^2) / (s sd)^2``
         (capped at 25 so the smallest noise levels do not dominate), averaged over the
         gate's pixels.
         """
@@ -481,7 +483,7 @@ class CompositeWorldModel(nn.Module):
                           * cfg.train_p_std + cfg.train_p_mean)
         noise = torch.randn(target.shape, generator=generator, device=gen_device).to(device)
         noisy = target + sigma.reshape(b, 1, 1, 1, 1) * noise
-        x0 = self.denoise(noisy, sigma, inputs)
+        x0 = self.denoise(noisy, sigma, replace(inputs, forced=None))  # rules: sampling only
         sd = cfg.sigma_data
         weight = ((sigma ** 2 + sd ** 2) / (sigma * sd) ** 2).clamp(max=25.0)
         gate = inputs.change
