@@ -25,7 +25,8 @@ import torch
 
 from ctrl_world_ros.model.cancellation import StopCheck
 from ctrl_world_ros.model.composite.geometry import ChunkGeometry, GeometryBuilder
-from ctrl_world_ros.model.composite.held_object import find_held_object, HeldObjectLayer
+from ctrl_world_ros.model.composite.held_object import (
+    find_held_object, HeldObjectLayer, support_height)
 from ctrl_world_ros.model.composite.model import (
     CompositeWorldModel, unstack_views, warp_views)
 from ctrl_world_ros.robot.arm_geometry import ArmRenderer
@@ -181,8 +182,14 @@ class CompositePredictor:
                 seen = geometry.reference_static_valid[index] > 0.5
                 flange_view = np.array(self._rig.on_flange)[:, None, None] & seen
                 filled = np.where(flange_view[..., None], static, filled)
+            surface = 0.0
+            if released:  # it falls onto what is below
+                surface = support_height(self._background, self._valid, cameras,
+                                         self._rig.on_flange, point[:2],
+                                         point[2] - self._layer.held.rest_height,
+                                         self._layer.held.size)
             shown[index] = self._layer.draw(frame, filled, arm[index], cameras, point,
-                                            released, geometry.shift[index])
+                                            released, geometry.shift[index], surface)
             if released:
                 self._background[shown[index]] = frame[shown[index]]
                 self._valid |= shown[index]

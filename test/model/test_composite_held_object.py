@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from ctrl_world_ros.model.composite.held_object import find_held_object, HeldObjectLayer
+from ctrl_world_ros.model.composite.held_object import (
+    find_held_object, HeldObjectLayer, support_height, SUPPORT_STEP)
 from ctrl_world_ros.model.shipped import SIM_START
 from ctrl_world_ros.robot.arm_geometry import ArmRenderer
 from ctrl_world_ros.robot.camera import project_points
@@ -118,3 +119,25 @@ def test_the_whole_object_is_found_but_not_what_touches_it(scene):
                                      rig.at(flange), rig.on_flange, point)
     assert np.array_equal(held.mask[0], bar)
     assert np.all(cleared[0][v - 5:v + 2, u + 3:u + 6] == 235)  # the bowl stays
+
+
+def test_a_let_go_object_lands_on_the_surface_both_views_agree_on(scene):
+    rig, point, flange = scene
+    memory, _ = _table_with_block(rig, point)
+    valid = np.ones(memory.shape[:3], bool)
+    cameras = rig.at(flange)
+    xy = point[:2]
+    size = 0.04
+    assert support_height(memory, valid, cameras, rig.on_flange, xy, 0.1, size) == 0.0
+    # the views see different things everywhere but at a surface 5 cm up
+    memory = np.random.default_rng(0).integers(0, 256, memory.shape, np.uint8)
+    offsets = np.linspace(-size / 4, size / 4, 5)
+    for dx in offsets:
+        for dy in offsets:
+            point = np.array([xy[0] + dx, xy[1] + dy, 0.05])
+            (u0, v0), (u1, v1) = (np.round(project_points(cameras[view], point)[0]).astype(
+                int) for view in (0, 1))
+            memory[1, v1, u1] = memory[0, v0, u0]
+    landed = support_height(memory, valid, cameras, rig.on_flange, xy, 0.1, size)
+    assert abs(landed - 0.05) <= SUPPORT_STEP + 1e-9
+    assert support_height(memory, valid, cameras, rig.on_flange, xy, 0.02, size) <= 0.02

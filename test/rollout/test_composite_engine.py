@@ -114,6 +114,7 @@ def test_the_memory_under_the_grasp_point_follows_the_gripper(engine, start, gra
 def test_a_held_object_leaves_with_the_hand_and_stays_where_it_is_let_go(start):
     from dataclasses import replace
     from ctrl_world_ros.model.composite.config import get_composite_config
+    from ctrl_world_ros.model.composite.held_object import support_height
     from ctrl_world_ros.robot.arm_geometry import ArmRenderer
     from ctrl_world_ros.robot.camera import project_points
     from ctrl_world_ros.rollout.composite_predictor import CompositePredictor
@@ -160,8 +161,13 @@ def test_a_held_object_leaves_with_the_hand_and_stays_where_it_is_let_go(start):
     for view, (u, v) in enumerate(pixels):
         assert not np.any(np.all(background[view, v - 1:v + 2, u - 1:u + 2] == block, -1))
     opening = [0.5, 0.3, 0.1, 0.0, 0.0, 0.0]
+    before, seen_before = predictor.memory
+    lifted_flange = renderer.link_poses(lifted[None])[0][renderer.flange_index]
+    surface = support_height(before, seen_before, rig.at(lifted_flange), rig.on_flange,
+                             lifted_point[:2], lifted_point[2] - grasp_point[2],
+                             predictor._layer.held.size)
     frames = chunk(frames[-1], np.repeat(lifted[None], 6, axis=0), opening)  # let go
-    rest, _ = grasp_pixels(lifted, height=grasp_point[2])
+    rest, _ = grasp_pixels(lifted, height=surface + grasp_point[2])
     background, seen = predictor.memory
     for view, (u, v) in enumerate(rest):
         assert seen[view, v, u] and np.all(background[view, v, u] == block)

@@ -13,10 +13,10 @@ change gate. Here the robot's own knowledge moves it:
 * while it is held (:meth:`HeldObjectLayer.draw`): a fixed view shows it moved with the
   grasp point's projection, and where it was the background takes its place; a camera on
   the flange shows a cube of the object's size and median colour at the grasp point;
-* at the release: it comes to rest below the grasp point at the height it was grasped from
-  (a table-level support; a block released onto another one is drawn sunk into it), the
-  background memory takes it there, and the later frames show it there in front of all
-  but the arm until the next grasp.
+* at the release: it falls straight down onto the surface below (:func:`support_height`:
+  the lowest height at which the two fixed views agree on the colour there; the table, a
+  bowl's floor, the top of a block), the background memory takes it there, and the later
+  frames show it there in front of all but the arm until the next grasp.
 
 Plain numpy + OpenCV; what the layer needs is what a robot has: the published frames, the
 background memory, the grasp point from FK and the rig calibration.
@@ -44,6 +44,12 @@ MIN_PIXELS = 3
 
 SIZE_RANGE = (0.015, 0.08)
 """Bounds of the object's estimated edge, m."""
+
+SUPPORT_STEP = 0.005
+"""Height step of the search for the surface a let-go object lands on, m."""
+
+SUPPORT_AGREEMENT = 30.0
+"""RGB distance (0-255 scale) below which two fixed views see the same surface point."""
 
 
 @dataclass(frozen=True)
@@ -152,6 +158,58 @@ def _grown(mask: np.ndarray) -> np.ndarray:
     return np.stack([_grown(m) for m in mask])
 
 
+def support_height(memory: np.ndarray, memory_valid: np.ndarray,
+                   cameras: Sequence[CameraCalibration], on_flange: Sequence[bool],
+                   xy: np.ndarray, highest: float, size: float) -> float:
+    """Return the height of the surface below ``xy`` that a let-go object lands on, m.
+
+    A surface is where the first two fixed views agree: at each height from the table (0)
+    up to ``highest`` (step :data:`SUPPORT_STEP`), a 5 x 5 grid of points over the middle
+    of the object's footprint (``size`` / 2 across) is projected into both views, and the
+    background memory's colours there are compared (mean RGB distance). Inside a solid object (a
+    block under the hand) the views see its different faces; on its top, on a bowl's
+    floor, on the table they see the same points. The lowest height whose disagreement is
+    within :data:`SUPPORT_AGREEMENT` / 6 of the least is the surface (0 when fewer than
+    two fixed views see the footprint).
+
+    Args:
+        memory: [V, H, W, 3] uint8 the background memory.
+        memory_valid: [V, H, W] bool where it holds a pixel.
+        cameras: each view's calibration (model size).
+        on_flange: per view, whether its camera rides on the flange.
+        xy: [2] the point in the base frame, m.
+        highest: the highest surface to consider, m.
+        size: the object's width, m.
+
+    """
+    views = [view for view in range(len(cameras)) if not on_flange[view]][:2]
+    if len(views) < 2:
+        return 0.0
+    height, width = memory.shape[1:3]
+    offsets = np.linspace(-size / 4.0, size / 4.0, 5)
+    grid = np.stack(np.meshgrid(offsets, offsets), axis=-1).reshape(-1, 2) + np.asarray(
+        xy, np.float64)[:2]
+    levels = np.arange(0.0, max(float(highest), 0.0) + 1e-9, SUPPORT_STEP)
+    disagreement = []
+    for level in levels:
+        points = np.concatenate([grid, np.full((len(grid), 1), level)], axis=1)
+        colours, seen = [], np.ones(len(grid), bool)
+        for view in views:
+            uv = np.round(project_points(cameras[view], points)[0]).astype(int)
+            inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (
+                uv[:, 1] < height)
+            uv = np.clip(uv, 0, [width - 1, height - 1])
+            seen &= inside & memory_valid[view][uv[:, 1], uv[:, 0]]
+            colours.append(memory[view][uv[:, 1], uv[:, 0]].astype(np.float32))
+        disagreement.append(float(np.linalg.norm(colours[0] - colours[1], axis=-1)[
+            seen].mean()) if seen.sum() >= len(grid) // 2 else np.inf)
+    disagreement = np.asarray(disagreement)
+    if not np.isfinite(disagreement).any():
+        return 0.0
+    good = disagreement <= disagreement.min() + SUPPORT_AGREEMENT / 6.0
+    return float(levels[np.argmax(good)])
+
+
 def _shifted(image: np.ndarray, offset: np.ndarray) -> np.ndarray:
     """Return ``image`` [H, W, ...] moved by the whole-pixel ``offset`` (u, v); 0 outside."""
     du, dv = (int(round(float(o))) for o in offset)
@@ -207,7 +265,8 @@ class HeldObjectLayer:
 
     def draw(self, frame: np.ndarray, background: np.ndarray, arm: np.ndarray,
              cameras: Sequence[CameraCalibration], grasp_point: np.ndarray,
-             released: bool, shift: Optional[np.ndarray] = None) -> np.ndarray:
+             released: bool, shift: Optional[np.ndarray] = None,
+             surface: float = 0.0) -> np.ndarray:
         """Draw the held object into ``frame`` in place; return where it is [V, H, W] bool.
 
         Each frame of a chunk is predicted from the chunk's current frame, so a fixed view
@@ -230,6 +289,9 @@ class HeldObjectLayer:
                 network would otherwise redraw it where the retreating hand uncovers it).
             shift: [V, 2] the grasp point's pixel motion (u, v) from the chunk's current
                 frame to this one (None: none).
+            surface: the height of the surface a let-go object lands on, m (the grasp
+                point then rests ``rest_height`` above it: the object was grasped from the
+                table; :func:`support_height`).
 
         """
         held = self._held
@@ -237,7 +299,8 @@ class HeldObjectLayer:
         fixed = ~self._on_flange
         if held is not None:
             grasp_point = np.asarray(grasp_point, np.float64)
-            point = (np.array([grasp_point[0], grasp_point[1], held.rest_height])
+            point = (np.array([grasp_point[0], grasp_point[1],
+                               float(surface) + held.rest_height])
                      if released else grasp_point)
             offsets = {view: project_points(cameras[view], point)[0] - held.anchor[view]
                        for view in np.flatnonzero(fixed)}
