@@ -14,9 +14,10 @@ change gate. Here the robot's own knowledge moves it:
   grasp point's projection, and where it was the background takes its place; a camera on
   the flange shows a cube of the object's size and median colour at the grasp point;
 * at the release: it falls straight down onto the surface below (:func:`support_height`:
-  the lowest height at which the two fixed views agree on the colour there; the table, a
-  bowl's floor, the top of a block), the background memory takes it there, and the later
-  frames show it there in front of all but the arm until the next grasp.
+  the lowest height at which the two fixed views agree on the colours over the middle of
+  its footprint; the table, a bowl's floor, the top of a block), the background memory
+  takes it there, and the later frames show it there in front of all but the arm until the
+  next grasp.
 
 Plain numpy + OpenCV; what the layer needs is what a robot has: the published frames, the
 background memory, the grasp point from FK and the rig calibration.
@@ -48,8 +49,9 @@ SIZE_RANGE = (0.015, 0.08)
 SUPPORT_STEP = 0.005
 """Height step of the search for the surface a let-go object lands on, m."""
 
-SUPPORT_AGREEMENT = 30.0
-"""RGB distance (0-255 scale) below which two fixed views see the same surface point."""
+SUPPORT_MARGIN = 5.0
+"""How much more (mean RGB distance, 0-255 scale) the two fixed views may disagree at a
+lower height than at the height they agree on best, for the lower one to be the surface."""
 
 
 @dataclass(frozen=True)
@@ -169,8 +171,8 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     background memory's colours there are compared (mean RGB distance). Inside a solid object (a
     block under the hand) the views see its different faces; on its top, on a bowl's
     floor, on the table they see the same points. The lowest height whose disagreement is
-    within :data:`SUPPORT_AGREEMENT` / 6 of the least is the surface (0 when fewer than
-    two fixed views see the footprint).
+    within :data:`SUPPORT_MARGIN` of the least is the surface (0 when fewer than two fixed
+    views see the footprint).
 
     Args:
         memory: [V, H, W, 3] uint8 the background memory.
@@ -206,7 +208,7 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     disagreement = np.asarray(disagreement)
     if not np.isfinite(disagreement).any():
         return 0.0
-    good = disagreement <= disagreement.min() + SUPPORT_AGREEMENT / 6.0
+    good = disagreement <= disagreement.min() + SUPPORT_MARGIN
     return float(levels[np.argmax(good)])
 
 
