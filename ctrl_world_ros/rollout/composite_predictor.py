@@ -175,9 +175,13 @@ class CompositePredictor:
                     self._background = cleared
                     LOGGER.debug('holding an object of %.3f m', held.size)
                 self._layer.grasp(held)
+            if self._layer.idle:
+                continue
             released = self._layer.held is not None and after < GRIPPER_ACTS
             filled = np.where(self._valid[..., None], self._background, frame)
-            if geometry.reference_homography is not None:
+            holding = self._layer.held is not None and not released
+            if geometry.reference_homography is not None and not holding:
+                # a flange camera's background: used where the cube was, once it is let go
                 static = warp_views(self._first, geometry.reference_homography[index])
                 seen = geometry.reference_static_valid[index] > 0.5
                 flange_view = np.array(self._rig.on_flange)[:, None, None] & seen

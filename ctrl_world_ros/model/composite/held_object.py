@@ -83,14 +83,9 @@ def _disk(shape: Tuple[int, int], centre: np.ndarray, radius: float) -> np.ndarr
 
 def _touching(mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     """Return the 8-connected parts of ``mask`` [H, W] bool that overlap ``seeds``."""
-    count, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
     hit = np.unique(labels[seeds & mask])
     return np.isin(labels, hit[hit > 0])
-
-
-def _radius_pixels(camera: CameraCalibration, point: np.ndarray, radius: float) -> float:
-    _, depth = project_points(camera, point)
-    return float(camera.fx * radius / max(float(depth), 1e-3))
 
 
 def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
@@ -120,8 +115,9 @@ def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
         if on_flange[view]:
             continue
         camera = cameras[view]
-        anchor[view] = project_points(camera, grasp_point)[0]
-        radius = _radius_pixels(camera, grasp_point, SEARCH_RADIUS)
+        anchor[view], depth = project_points(camera, grasp_point)
+        depth = max(float(depth), 1e-3)
+        radius = camera.fx * SEARCH_RADIUS / depth
         seeds = _disk((height, width), anchor[view], radius) & memory_valid[view]
         region = _disk((height, width), anchor[view], EXTENT * radius) & memory_valid[view]
         if seeds.sum() < MIN_PIXELS:
@@ -142,8 +138,7 @@ def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
         edge = _grown(found) & region  # its blended edge pixels too
         cleared[view][edge] = background[edge]
         colours.append(memory[view][found])
-        _, depth = project_points(camera, grasp_point)
-        sizes.append(float(np.sqrt(found.sum())) * float(depth) / camera.fx)
+        sizes.append(float(np.sqrt(found.sum())) * depth / camera.fx)
     if not colours:
         return None, memory
     pixels = np.where(mask[..., None], memory, 0).astype(np.uint8)
@@ -249,6 +244,11 @@ class HeldObjectLayer:
     def held(self) -> Optional[HeldObject]:
         """Return the held object (None: nothing held)."""
         return self._held
+
+    @property
+    def idle(self) -> bool:
+        """Return whether nothing is held or resting where it was let go (draw is a no-op)."""
+        return self._held is None and self._resting is None
 
     def grasp(self, held: Optional[HeldObject]) -> None:
         """Start holding ``held`` (from :func:`find_held_object`; None: the grasp missed)."""
