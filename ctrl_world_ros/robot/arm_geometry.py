@@ -132,6 +132,11 @@ class ArmRenderer:
         if len(self._links) > 16:
             raise ValueError(f'{len(self._links)} links do not fit a 16-bit mask')
         self._points = tuple(_capsule_points(capsules) for capsules in self._by_link)
+        # Every capsule's end points [C, 2, 3] (link frame) and its bit, in drawing order.
+        self._ends = np.array([(c.start, c.end) for group in self._by_link for c in group],
+                              np.float64)
+        self._end_link = np.array([index for index, group in enumerate(self._by_link)
+                                   for _ in group])
 
     @property
     def links(self) -> Tuple[str, ...]:
@@ -169,11 +174,16 @@ class ArmRenderer:
         """Return the uint16 bit mask [H, W] of the links at ``poses`` [L, 4, 4] in one view."""
         bits = np.zeros((calibration.height, calibration.width), dtype=np.uint16)
         scratch = np.zeros_like(bits, dtype=np.uint8)
+        rotations, origins = poses[self._end_link, :3, :3], poses[self._end_link, :3, 3]
+        uv, depth = project_points(calibration, np.einsum('cek,cjk->cej', self._ends,
+                                                          rotations) + origins[:, None])
+        row = 0
         for index, capsules in enumerate(self._by_link):
             drawn = False
             for capsule in capsules:
-                drawn |= _draw_capsule(scratch, capsule, poses[index], calibration,
-                                       self._margin, self._margin_pixels)
+                drawn |= _draw_projected(scratch, uv[row], depth[row], capsule.radius,
+                                         calibration, self._margin, self._margin_pixels)
+                row += 1
             if drawn:
                 np.bitwise_or(bits, scratch.astype(np.uint16) << index, out=bits)
                 scratch[...] = 0
@@ -207,6 +217,38 @@ class ArmRenderer:
         design = np.concatenate([uv_after, np.ones((len(uv_after), 1))], axis=1)
         solution, *_ = np.linalg.lstsq(design, uv_before, rcond=None)
         return solution.T
+
+    def link_motions(self, indices: Sequence[int], before: np.ndarray, after: np.ndarray,
+                     camera_before: CameraCalibration,
+                     camera_after: CameraCalibration) -> np.ndarray:
+        """Return [N, 2, 3]: :meth:`link_motion` of each bit in ``indices`` at once.
+
+        ``before`` and ``after`` are the poses [L, 4, 4] of every bit's link. The points of
+        all the links are projected together and the N least-squares fits solved as one
+        batch (pseudo-inverses), so this costs about one :meth:`link_motion`.
+        """
+        indices = [int(index) for index in indices]
+        if not indices:
+            return np.zeros((0, 2, 3))
+        counts = [len(self._points[index]) for index in indices]
+        local = np.zeros((len(indices), max(counts), 3))
+        used = np.zeros(local.shape[:2], bool)
+        for row, (index, count) in enumerate(zip(indices, counts)):
+            local[row, :count] = self._points[index]
+            used[row, :count] = True
+        rotations, origins = before[indices, :3, :3], before[indices, :3, 3]
+        uv_before, depth_before = project_points(
+            camera_before, np.einsum('npk,njk->npj', local, rotations) + origins[:, None])
+        rotations, origins = after[indices, :3, :3], after[indices, :3, 3]
+        uv_after, depth_after = project_points(
+            camera_after, np.einsum('npk,njk->npj', local, rotations) + origins[:, None])
+        behind = np.any(used & ((depth_before <= 0.02) | (depth_after <= 0.02)), axis=1)
+        design = np.concatenate([uv_after, np.ones(uv_after.shape[:2] + (1,))], axis=2)
+        design = np.where(used[..., None] & ~behind[:, None, None], design, 0.0)
+        target = np.where(used[..., None] & ~behind[:, None, None], uv_before, 0.0)
+        motions = np.swapaxes(np.linalg.pinv(design) @ target, 1, 2)
+        motions[behind] = np.eye(2, 3)
+        return motions
 
     def moved_bits(self, before: np.ndarray, after: np.ndarray, gripper_before: float,
                    gripper_after: float, tolerance: float = 5e-4) -> int:
@@ -255,9 +297,17 @@ def _draw_capsule(image: np.ndarray, capsule: Capsule, pose: np.ndarray,
     """Draw one capsule filled with 1 into ``image`` [H, W] uint8; False when not drawn."""
     ends = np.array([capsule.start, capsule.end]) @ pose[:3, :3].T + pose[:3, 3]
     uv, depth = project_points(calibration, ends)
+    return _draw_projected(image, uv, depth, capsule.radius, calibration, margin,
+                           margin_pixels)
+
+
+def _draw_projected(image: np.ndarray, uv: np.ndarray, depth: np.ndarray, radius: float,
+                    calibration: CameraCalibration, margin: float,
+                    margin_pixels: float) -> bool:
+    """Draw a capsule of ``radius`` (m) with projected ends uv [2, 2] at depths [2] (m)."""
     if np.any(depth <= 0.02) or not np.all(np.isfinite(uv)) or np.any(np.abs(uv) > 1e5):
         return False
-    radius = capsule.radius * margin * calibration.fx / float(np.min(depth))
+    radius = radius * margin * calibration.fx / float(np.min(depth))
     thickness = max(1, int(round(2 * radius + 2 * margin_pixels)))
     points = [tuple(int(round(c)) for c in point) for point in uv]
     cv2.line(image, points[0], points[1], 1, thickness)

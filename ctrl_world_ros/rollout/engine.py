@@ -268,10 +268,7 @@ class ImaginationEngine:
 
         after_start = frame_steps > 0
         keyframes = np.concatenate([self._image[None], predicted[after_start]])
-        lower, upper, weight = frame_schedule(self._chunk, count)
-        blend = weight[:, None, None, None, None]
-        images = ((1.0 - blend) * keyframes[lower] + blend * keyframes[upper]).round().astype(
-            np.uint8)
+        images = _fill_steps(keyframes, *frame_schedule(self._chunk, count))
 
         base = state.step
         if latents is not None:
@@ -320,3 +317,19 @@ class ImaginationEngine:
     def _require_episode(self) -> None:
         if self._state is None:
             raise RuntimeError('no episode: call reset() with an initial observation first')
+
+
+def _fill_steps(keyframes: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                weight: np.ndarray) -> np.ndarray:
+    """Return the images [N, V, H, W, 3] uint8 of N control steps from keyframes [K, ...].
+
+    Step i is ``(1 - weight[i]) * keyframes[lower[i]] + weight[i] * keyframes[upper[i]]``
+    rounded (:func:`frame_schedule`); a step of weight 0 is its keyframe, copied.
+    """
+    images = np.empty((len(lower),) + keyframes.shape[1:], np.uint8)
+    for index, (low, high, share) in enumerate(zip(lower, upper, weight)):
+        if share == 0.0:
+            images[index] = keyframes[low]
+        else:
+            images[index] = ((1.0 - share) * keyframes[low] + share * keyframes[high]).round()
+    return images

@@ -313,28 +313,35 @@ class GeometryBuilder:
         current frame shows that link there (given ``top_now``, the current frame's
         :meth:`_top_link`: as the most distal link there, so not behind another one).
         """
-        covered = bits > 0
-        if not covered.any():
-            return
         if top is None:
             top = self._top_link(bits)
+        covered = top >= 0
+        if not covered.any():
+            return
+        links = np.unique(top[covered])
+        links = links[(moved >> links.astype(np.int64)) & 1 > 0]
+        if not len(links):
+            return
+        motions = self._renderer.link_motions(links, current, future, camera_now, camera)
+        row_of = np.full(int(links.max()) + 1, -1, np.int64)
+        row_of[links] = np.arange(len(links))
+        rows_of_top = np.where(covered, row_of[np.clip(top, 0, len(row_of) - 1)], -1)
+        pixels = rows_of_top >= 0
+        link = top[pixels]
+        motion = motions[rows_of_top[pixels]]  # [N, 2, 3]
+        grid = self._grid[pixels]
+        uv = np.einsum('nk,njk->nj', grid, motion[:, :, :2].astype(np.float32)) + motion[:, :, 2]
+        source[pixels] = uv
         height, width = bits.shape
-        for index in np.unique(top[covered]):
-            if not (moved >> int(index)) & 1:
-                continue
-            pixels = top == index
-            motion = self._renderer.link_motion(int(index), current[index], future[index],
-                                                camera_now, camera)
-            uv = self._grid[pixels] @ motion[:, :2].T.astype(np.float32) + motion[:, 2]
-            source[pixels] = uv
-            cols, rows = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
-            inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
-            same = np.zeros(len(uv), bool)
-            if top_now is not None:
-                same[inside] = top_now[rows[inside], cols[inside]] == index
-            else:
-                same[inside] = (bits_now[rows[inside], cols[inside]] >> int(index)) & 1 > 0
-            valid[pixels] = same
+        cols, rows = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
+        same = np.zeros(len(uv), bool)
+        if top_now is not None:
+            same[inside] = top_now[rows[inside], cols[inside]] == link[inside]
+        else:
+            same[inside] = (bits_now[rows[inside], cols[inside]].astype(np.int64)
+                            >> link[inside].astype(np.int64)) & 1 > 0
+        valid[pixels] = same
 
     @staticmethod
     def _top_link(bits: np.ndarray) -> np.ndarray:

@@ -124,6 +124,21 @@ def unstack_views(stacked: torch.Tensor, num_views: int) -> np.ndarray:
     return pixels.movedim(-4, -1).cpu().numpy()
 
 
+def _first_argmax(columns: Sequence[torch.Tensor]) -> torch.Tensor:
+    """Return [N, 1, H, W] int64: the index of the largest of K columns [N, 1, H, W].
+
+    The first on ties, as ``argmax`` over the stacked columns, without stacking them (an
+    argmax across channels is slow on CPU).
+    """
+    best = columns[0]
+    chosen = torch.zeros(best.shape, dtype=torch.int64, device=best.device)
+    for k, column in enumerate(columns[1:], start=1):
+        larger = column > best
+        chosen = torch.where(larger, k, chosen)
+        best = torch.where(larger, column, best)
+    return chosen
+
+
 def warp_views(images: np.ndarray, homography: np.ndarray) -> np.ndarray:
     """Warp views [V, H, W, 3] uint8 by per-view H [V, 3, 3] (target -> source pixels)."""
     import cv2
@@ -447,16 +462,23 @@ class CompositeWorldModel(nn.Module):
             arm_valid = self._per_frame(inputs.arm_valid)
             columns.append(torch.where(arm_valid > 0.5, logits[:, 4:5], blocked))
             sources.append(self._per_frame(inputs.arm))
-        weights = torch.softmax(torch.cat(columns, dim=1), dim=1)
-        if inputs.forced is not None:
-            forced = self._per_frame(inputs.forced)  # [B*F, 1, VH, W]
-            chosen = torch.nn.functional.one_hot(forced.clamp(min=0)[:, 0], len(sources))
-            weights = torch.where(forced >= 0, chosen.movedim(-1, 1).to(weights.dtype),
-                                  weights)
-        if hard:
-            weights = torch.nn.functional.one_hot(weights.argmax(dim=1), len(sources)).movedim(
-                -1, 1).to(weights.dtype)
-        mixed = sum(weights[:, k:k + 1] * source for k, source in enumerate(sources))
+        forced = None if inputs.forced is None else self._per_frame(inputs.forced)
+        if hard:  # each pixel its forced or most likely candidate: selected, not blended
+            chosen = _first_argmax(columns)  # [B*F, 1, VH, W]
+            if forced is not None:
+                chosen = torch.where(forced >= 0, forced, chosen)
+            mixed = sources[0]
+            for k in range(1, len(sources)):
+                mixed = torch.where(chosen == k, sources[k], mixed)
+            weights = (chosen == torch.arange(len(sources)).reshape(1, -1, 1, 1)).to(
+                flat.dtype)
+        else:
+            weights = torch.softmax(torch.cat(columns, dim=1), dim=1)
+            if forced is not None:
+                chosen = torch.nn.functional.one_hot(forced.clamp(min=0)[:, 0], len(sources))
+                weights = torch.where(forced >= 0, chosen.movedim(-1, 1).to(weights.dtype),
+                                      weights)
+            mixed = sum(weights[:, k:k + 1] * source for k, source in enumerate(sources))
         change = self._per_frame(inputs.change)
         x0 = torch.where(change > 0.5, mixed, static).reshape(noisy.shape)
         if return_weights:

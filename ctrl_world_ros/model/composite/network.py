@@ -120,7 +120,8 @@ class CompositeNetwork(nn.Module):
             inputs: [N, C_in - 3, V*H, W], every input but the noisy target.
 
         Returns:
-            The stem's share [N, w0, V*H / f, W / f] and the head's [N, 2 head, V*H, W].
+            The stem's share [N, w0, V*H / f, W / f] and the head's [N, 2 head, V*H, W]
+            (channels-last tensors, as the network's output).
 
         """
         inputs = inputs.contiguous(memory_format=torch.channels_last)
@@ -160,4 +161,4 @@ class CompositeNetwork(nn.Module):
         weight = self.head_mix.weight
         mixed = F.silu(F.conv2d(features_full, weight[:, :head])
                        + F.conv2d(noisy, weight[:, head:head + 3]) + mix_share)
-        return self.head_out(mixed).contiguous()
+        return self.head_out(mixed)
