@@ -1,0 +1,92 @@
+"""Benchmark: the held-object layer's support search on real simulator frames.
+
+Where the gripper lets go, the layer drops the object onto the surface the two fixed
+views agree on (:func:`ctrl_world_ros.model.composite.held_object.support_height`). This
+scores that search where the truth is known: for every simulator episode's first frame
+(scaled to the model's view size, with its rig calibration) it searches above the bowl's
+centre (true surface: the bowl's floor, 1 cm) and above every block on the table (true
+surface: the block's top) up to ``--highest`` m, and compares with the simulator's
+object state (used for scoring only). Prints one JSON line per surface and a last one
+with the summary: how many were found within ``--tolerance`` m, the mean absolute
+error, by kind (bowl, block).
+
+Example::
+
+    python bench/support_search.py --tasks pick_place stack --seeds 4 --first-seed 500
+"""
+
+import argparse
+import json
+
+import cv2
+import numpy as np
+
+from ctrl_world_ros.model.composite.config import get_composite_config
+from ctrl_world_ros.model.composite.held_object import support_height
+from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
+
+BOWL_FLOOR = 0.01
+"""Height of the simulator bowl's floor above the table, m (``sim/scene.py``)."""
+
+PARKED_BELOW = -0.1
+"""Objects a task does not use are parked under the table (z below this, m)."""
+
+
+def surfaces(env: DroidSimEnv):
+    """Yield (name, kind, xy [2], true surface height m, object width m) of the scene."""
+    for name, pose in env.state().objects.items():
+        pose = np.asarray(pose, np.float64)
+        if name == 'towel' or pose[2] < PARKED_BELOW:
+            continue
+        if name == 'bowl':
+            yield name, 'bowl', pose[:2], BOWL_FLOOR, 0.045
+        else:
+            yield name, 'block', pose[:2], 2.0 * pose[2], 0.045
+
+
+def main() -> None:
+    """Score the support search and print JSON lines."""
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--tasks', nargs='+', default=['pick_place', 'stack'])
+    parser.add_argument('--seeds', type=int, default=4)
+    parser.add_argument('--first-seed', type=int, default=500)
+    parser.add_argument('--highest', type=float, default=0.07,
+                        help='highest surface searched, m (the layer: the bottom of the object '
+                             'let go)')
+    parser.add_argument('--tolerance', type=float, default=0.01, help='m')
+    parser.add_argument('--config', default='default', help='model config (its view size)')
+    args = parser.parse_args()
+    config = get_composite_config(args.config)
+    width, height = config.view_width, config.view_height
+    env = DroidSimEnv(DroidSimConfig())
+    rows = []
+    for task in args.tasks:
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
+            observation = env.reset(task, seed)
+            rig = env.rig_calibration().resized(width, height)
+            views = np.stack([cv2.resize(np.asarray(observation.images[name]), (width, height),
+                                         interpolation=cv2.INTER_AREA)
+                              for name in env.config.views])
+            valid = np.ones(views.shape[:3], bool)
+            for name, kind, xy, truth, size in surfaces(env):
+                found = support_height(views, valid, rig.cameras, rig.on_flange, xy,
+                                       args.highest, size)
+                row = {'task': task, 'seed': seed, 'object': name, 'kind': kind,
+                       'true_m': round(float(truth), 4), 'found_m': round(float(found), 4),
+                       'error_m': round(float(found - truth), 4)}
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    summary = {'surfaces': len(rows), 'tolerance_m': args.tolerance}
+    for kind in ('bowl', 'block', 'all'):
+        chosen = [row for row in rows if kind in ('all', row['kind'])]
+        errors = np.abs([row['error_m'] for row in chosen])
+        summary[kind] = {'count': len(chosen),
+                         'within_tolerance': int(np.sum(errors <= args.tolerance + 1e-9)),
+                         'mean_abs_error_m': round(float(errors.mean()), 4) if len(chosen)
+                         else None}
+    print(json.dumps(summary))
+
+
+if __name__ == '__main__':
+    main()
