@@ -23,10 +23,10 @@ drives the simulator node, the world-model node or a real robot driver, switched
 (and service) remapping only.
 Its state is published as JSON on ``~/status`` (latched). Everything the episode does
 runs in one worker thread; the executor only delivers messages. SIGINT / SIGTERM end the
-node within about :data:`ctrl_world_ros.ros.robot_interface.SHUTDOWN_WAIT_S` plus the
+node within about :data:`ctrl_world_ros.ros.node_startup.SHUTDOWN_WAIT_S` plus the
 exit: the worker stops at its next check, and a worker still inside the policy after that
 wait is left behind (the process ends with
-:func:`ctrl_world_ros.ros.robot_interface.exit_process`). See
+:func:`ctrl_world_ros.ros.node_startup.exit_process`). See
 ``msg_docs/policy_client_node.md``.
 """
 
@@ -39,7 +39,7 @@ from typing import Any, Callable, Dict, List, NoReturn, Optional, Sequence, Tupl
 import numpy as np
 import rclpy
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
@@ -54,13 +54,15 @@ from ctrl_world_ros.robot.actions import NS_PER_S
 from ctrl_world_ros.robot.description import finger_to_gripper, RobotDescription
 from ctrl_world_ros.ros import conversions
 from ctrl_world_ros.ros.node_config import SetupError
+from ctrl_world_ros.ros.node_startup import (
+    declare_config, exit_process, print_to_stderr, run_guarded, serving, SHUTDOWN_WAIT_S,
+    spin_until_shutdown, start_node)
 from ctrl_world_ros.ros.observation_sync import ObservationSync, RobotState, SyncedObservation
 from ctrl_world_ros.ros.policy_client_config import load_calibration_file, PolicyClientConfig
 from ctrl_world_ros.ros.policy_client_robot import (
     ChunkRobot, EpisodeError, POLL_S, RobotEnvironment, RobotLink, Stopped, StreamRobot)
-from ctrl_world_ros.ros.robot_interface import (
-    declare_config, exit_process, latched_qos, print_to_stderr, run_guarded, SHUTDOWN_WAIT_S,
-    spin_until_shutdown, start_node, WarningThrottle)
+from ctrl_world_ros.ros.topic_qos import latched_qos
+from ctrl_world_ros.ros.warning_throttle import WarningThrottle
 
 NODE_NAME = 'policy_client_node'
 _START_PATTERN = 'started at sim time '
@@ -448,7 +450,7 @@ class _NodeAgent(Agent):
 def main(args: Optional[Sequence[str]] = None, policy: Optional[Policy] = None) -> NoReturn:
     """Run the node (see :func:`run`), then end the process with its exit status.
 
-    The process ends here (:func:`ctrl_world_ros.ros.robot_interface.exit_process`: no
+    The process ends here (:func:`ctrl_world_ros.ros.node_startup.exit_process`: no
     interpreter teardown, which took seconds with torch loaded, and no wait for a worker
     still inside the policy).
     """
@@ -469,7 +471,7 @@ def run(args: Optional[Sequence[str]] = None, policy: Optional[Policy] = None) -
     executor.add_node(node)
     code = 0
     node.start()
-    try:
+    with serving(node, executor):
         if node.config.exit_when_done:
             spin_until_shutdown(executor, node.context, node.finished.done)
             if node.context.ok():  # the episode ended (not a signal)
@@ -477,15 +479,6 @@ def run(args: Optional[Sequence[str]] = None, policy: Optional[Policy] = None) -
                 node.flush_status()  # the last status reaches its subscribers before the exit
         else:
             spin_until_shutdown(executor, node.context)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError:
-        if node.context.ok():  # a signal during the wait-set build raises RCLError
-            raise
-    finally:
-        node.destroy_node()
-        executor.shutdown()
-        rclpy.try_shutdown()
     return code
 
 

@@ -23,32 +23,30 @@ Shutdown (SIGINT / SIGTERM, through rclpy): the worker stops between two steps o
 in progress (a world model between two sampler steps, a simulator between two control
 steps; :class:`ctrl_world_ros.rollout.cancellation.PredictionCancelled`), so the chunk
 being made is dropped, never published in part; the node waits at most
-:data:`SHUTDOWN_WAIT_S` for it, stops publishing, closes the episode file (which then holds
-every message published) and exits with status 0. Recording is on by default
-(``record_folder``); at start-up the unclosed files a killed node left in the record folder
-are recovered (``recover_episodes``).
+:data:`~ctrl_world_ros.ros.node_startup.SHUTDOWN_WAIT_S` for it, stops publishing, closes
+the episode file (which then holds every message published) and exits with status 0.
+Recording is on by default (``record_folder``); at start-up the unclosed files a killed node
+left in the record folder are recovered (``recover_episodes``).
+
+The node process around it (start-up, spin, exit status) is
+:mod:`ctrl_world_ros.ros.node_startup`; the topics' QoS :mod:`ctrl_world_ros.ros.topic_qos`.
 """
 
 from dataclasses import dataclass, field
 import queue
-import sys
 import threading
 import time
-import traceback
-from typing import Any, Callable, Dict, List, NoReturn, Optional, Sequence, Tuple, Type
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Type
 
 import cv2
 from geometry_msgs.msg import PoseStamped
 import numpy as np
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-import rclpy
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
-from rclpy.context import Context
-from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.publisher import Publisher
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile
 from rosgraph_msgs.msg import Clock as ClockMessage
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Float64MultiArray
@@ -67,111 +65,18 @@ from ctrl_world_ros.rollout.command_buffer import (
 from ctrl_world_ros.ros import conversions
 from ctrl_world_ros.ros.episode_recorder import EpisodeRecorder, RecordedTopic
 from ctrl_world_ros.ros.node_config import (
-    ParameterTable, resolve_record_folder, RobotNodeConfig, SetupError, VIEWS)
-from ctrl_world_ros.ros.process_exit import exit_now
+    resolve_record_folder, RobotNodeConfig, SetupError, VIEWS)
+from ctrl_world_ros.ros.node_startup import declare_config, print_to_stderr, SHUTDOWN_WAIT_S
+from ctrl_world_ros.ros.topic_qos import (
+    command_qos, message_type_name, output_qos, output_queue_depth)
+from ctrl_world_ros.ros.warning_throttle import WarningThrottle
 
 POLL_PERIOD_S = 0.02
 """Wall-clock period of the timer that hands closed chunks to the worker."""
-WARNING_INTERVAL_S = 1.0
-"""Repeats of one kind of warning within this wall-clock interval are counted, not logged."""
-OUTPUT_QUEUE_MIN_DEPTH = 30
-SHUTDOWN_WAIT_S = 1.0
-"""Wall-clock bound on the wait for the worker at shutdown: a job that does not stop
-within it (one sampler step longer than this) is abandoned, the episode file closed, and
-the process exits without it (:func:`exit_process`), so a signal ends the node within 2 s."""
 STOP_POLL_S = 0.02
 """Period at which a debug delay (``sampler_step_delay_s``...) checks for shutdown."""
-SPIN_CHECK_S = 0.25
-"""Longest wait of the executor before it checks again whether rclpy was shut down.
-
-A signal that comes while the executor is being created can trigger rclpy's wake-up guard
-condition before the executor has registered its own and shut the context down after the
-executor checked it: ``executor.spin()`` then waits forever (seen on the busy development
-machine). :func:`spin_until_shutdown` never waits longer than this.
-"""
 Message = Any
 """A ROS message instance."""
-
-
-def output_queue_depth(chunk_steps: int) -> int:
-    """Return the depth of every output publisher: two chunks' worth of steps, at least 30."""
-    return max(2 * chunk_steps, OUTPUT_QUEUE_MIN_DEPTH)
-
-
-def output_qos(depth: int) -> QoSProfile:
-    """Return the QoS of the observation outputs: reliable, volatile, keep last ``depth``.
-
-    A reliable publisher serves best-effort (sensor-data) subscribers and reliable ones.
-    """
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
-
-
-def command_qos() -> QoSProfile:
-    """Return the QoS of the command inputs: reliable, volatile, keep all.
-
-    Keep all: the middleware never drops a command the node has not read yet (a reliable
-    publisher of keep-last depth N can still overwrite its own unsent ones).
-    """
-    return QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
-
-
-def latched_qos() -> QoSProfile:
-    """Return the QoS of latched topics: reliable, transient local, keep last 1."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
-
-def message_type_name(msg_type: type) -> str:
-    """Return 'pkg/msg/Type' of a ROS message class (e.g. 'std_msgs/msg/String')."""
-    return f'{msg_type.__module__.split(".")[0]}/msg/{msg_type.__name__}'
-
-
-class WarningThrottle:
-    """Logs each kind of warning at most once per interval, counting the repeats.
-
-    Nothing is lost: a repeat within the interval is counted and the count is logged with
-    the next message of that kind, or by :meth:`flush` once the interval has passed.
-    """
-
-    def __init__(self, log: Callable[[str], None], interval_s: float = WARNING_INTERVAL_S,
-                 clock: Callable[[], float] = time.monotonic):
-        """Log through ``log``; measure intervals with ``clock`` (seconds)."""
-        self._log = log
-        self._interval = interval_s
-        self._clock = clock
-        self._lock = threading.Lock()
-        self._kinds: Dict[str, List] = {}  # kind -> [last log time, repeats, last text]
-
-    def warn(self, kind: str, text: str) -> None:
-        """Log ``text`` now, or count it if ``kind`` was logged less than an interval ago."""
-        now = self._clock()
-        with self._lock:
-            entry = self._kinds.get(kind)
-            if entry is not None and now - entry[0] < self._interval:
-                entry[1] += 1
-                entry[2] = text
-                return
-            repeats = entry[1] if entry is not None else 0
-            self._kinds[kind] = [now, 0, text]
-        self._log(text + (f' ({repeats} more like this in the last '
-                          f'{self._interval:g} s)' if repeats else ''))
-
-    def flush(self, force: bool = False) -> None:
-        """Log the counts of repeats whose interval has passed (all of them with ``force``)."""
-        now = self._clock()
-        pending = []
-        with self._lock:
-            for entry in self._kinds.values():
-                if entry[1] and (force or now - entry[0] >= self._interval):
-                    pending.append((entry[1], entry[2]))
-                    entry[0], entry[1] = now, 0
-        for repeats, text in pending:
-            self._log(f'{repeats} more like this in the last {self._interval:g} s, the latest: '
-                      f'{text}')
 
 
 @dataclass(frozen=True)
@@ -217,39 +122,6 @@ class _WorkItem:
     done: threading.Event = field(default_factory=threading.Event)
     result: Any = None
     error: Optional[BaseException] = None
-
-
-def declare_config(node: Node, config_class: Type[ParameterTable]) -> ParameterTable:
-    """Declare one ROS parameter per field of ``config_class``; return the settings.
-
-    Every parameter gets its field's description; those of ``config_class.DYNAMIC`` may
-    change while the node runs, all others are read-only. Unknown parameter overrides are
-    logged as a warning.
-
-    Raises:
-        SetupError: a parameter value is invalid (the message quotes it).
-
-    """
-    descriptions = config_class.parameter_descriptions()
-    values = {}
-    for name, default in config_class.parameter_defaults().items():
-        choices = config_class.parameter_choices(name)
-        descriptor = ParameterDescriptor(
-            description=descriptions[name], read_only=name not in config_class.DYNAMIC,
-            dynamic_typing=True,
-            additional_constraints=f'one of {list(choices)}' if choices else '')
-        values[name] = node.declare_parameter(name, default, descriptor).value
-    # rclpy has no public accessor for the overrides given to the node; a typo in a
-    # parameter name would otherwise be ignored without a word.
-    overrides = getattr(node, '_parameter_overrides', {}) or {}
-    unknown = sorted(set(overrides) - set(values) - {'use_sim_time'})
-    if unknown:
-        node.get_logger().warning(f'ignoring unknown parameters {unknown} (see '
-                                  f'msg_docs/{config_class.NODE_NAME}.md for the known ones)')
-    try:
-        return config_class.from_parameters(values)
-    except ValueError as error:
-        raise SetupError(str(error)) from None
 
 
 class RobotNode(Node):
@@ -854,97 +726,3 @@ class RobotNode(Node):
             self._close_episode_file()
             self._recorder = None
         super().destroy_node()
-
-
-def print_to_stderr(text: str) -> None:
-    """Print a line to stderr, ignoring a closed stream (a launcher that died, a closed pipe)."""
-    try:
-        print(text, file=sys.stderr, flush=True)
-    except (OSError, ValueError):
-        pass
-
-
-def run_guarded(function: Callable[..., int], *args: Any) -> int:
-    """Return ``function(*args)``, or 1 after printing the traceback of what it raised.
-
-    A node's ``main`` hands the status to :func:`exit_process` whatever happened.
-    """
-    try:
-        return function(*args)
-    except BaseException:  # noqa: B902 - reported, then the process ends with status 1
-        try:
-            traceback.print_exc()
-        except (OSError, ValueError):
-            pass
-        return 1
-
-
-def spin_until_shutdown(executor: Executor, context: Context,
-                        done: Optional[Callable[[], bool]] = None) -> None:
-    """Spin ``executor`` until ``context`` is shut down (or ``done()``), see SPIN_CHECK_S."""
-    while context.ok() and not (done is not None and done()):
-        executor.spin_once(timeout_sec=SPIN_CHECK_S)
-
-
-def exit_process(code: int) -> NoReturn:
-    """End the process with status ``code`` now, without the interpreter's teardown.
-
-    Call it once everything is closed (the node destroyed, rclpy shut down, which also
-    flushes the ROS log files); see :func:`ctrl_world_ros.ros.process_exit.exit_now`.
-    Skipping the module teardown also skips the wait for a worker abandoned in a long step
-    (:data:`SHUTDOWN_WAIT_S`).
-    """
-    exit_now(code)
-
-
-def start_node(node_class: Callable[[], Node], node_name: str) -> Tuple[Optional[Node], int]:
-    """Construct a node after ``rclpy.init``; return (node, 0), or (None, exit status).
-
-    A :class:`SetupError` or another exception at start-up is logged as fatal (status
-    1); SIGINT / SIGTERM during the start-up is a clean shutdown (status 0). Without a
-    node, rclpy is shut down.
-    """
-    try:
-        return node_class(), 0
-    except SetupError as error:
-        rclpy.logging.get_logger(node_name).fatal(f'cannot start: {error}')
-        code = 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        code = 0
-    except Exception as error:  # anything else at start-up: say what, exit non-zero
-        code = 0
-        if rclpy.ok():  # not a signal during the start-up (that is a clean shutdown)
-            rclpy.logging.get_logger(node_name).fatal(
-                f'cannot start: {type(error).__name__}: {error}')
-            code = 1
-    rclpy.try_shutdown()
-    return None, code
-
-
-def run_node(node_class: Callable[[], Node], node_name: str,
-             args: Optional[Sequence[str]] = None) -> int:
-    """Run a robot node until SIGINT / SIGTERM; return 0, or 1 when it cannot start.
-
-    SIGINT and SIGTERM are a clean shutdown (status 0, as rclpy and rclcpp nodes exit),
-    also during start-up. A node's ``main`` hands the status to :func:`exit_process`.
-    """
-    rclpy.init(args=args)
-    node, code = start_node(node_class, node_name)
-    if node is None:
-        return code
-    executor = MultiThreadedExecutor(num_threads=3)
-    executor.add_node(node)
-    try:
-        spin_until_shutdown(executor, node.context)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError:
-        # rclpy raises RCLError (a RuntimeError) instead of ExternalShutdownException when
-        # a signal shuts the context down while the executor builds its wait set.
-        if node.context.ok():
-            raise
-    finally:
-        node.destroy_node()
-        executor.shutdown(timeout_sec=SHUTDOWN_WAIT_S)
-        rclpy.try_shutdown()
-    return 0

@@ -41,9 +41,10 @@ from ctrl_world_ros.rollout.command_buffer import CommandChunk
 from ctrl_world_ros.rollout.engine import ChunkPrediction
 from ctrl_world_ros.ros import conversions
 from ctrl_world_ros.ros.node_config import SetupError, VIEWS
-from ctrl_world_ros.ros.robot_interface import (
-    EpisodeStart, exit_process, latched_qos, RobotNode, RobotSetup, run_guarded, run_node)
+from ctrl_world_ros.ros.node_startup import exit_process, run_guarded, run_node
+from ctrl_world_ros.ros.robot_interface import EpisodeStart, RobotNode, RobotSetup
 from ctrl_world_ros.ros.sim_robot_config import NEXT_SEED, SimRobotNodeConfig
+from ctrl_world_ros.ros.topic_qos import latched_qos
 from ctrl_world_ros.sim.env import DroidSimEnv, Observation
 
 NODE_NAME = 'sim_robot_node'
@@ -215,7 +216,7 @@ def _steps(observations: Sequence[Observation]) -> ChunkPrediction:
 def main(args: Optional[Sequence[str]] = None) -> NoReturn:
     """Run the node until SIGINT / SIGTERM; exit with status 0, or 1 when it cannot start.
 
-    The process ends here (:func:`ctrl_world_ros.ros.robot_interface.exit_process`).
+    The process ends here (:func:`ctrl_world_ros.ros.node_startup.exit_process`).
     """
     exit_process(run_guarded(run_node, SimRobotNode, NODE_NAME, args))
 

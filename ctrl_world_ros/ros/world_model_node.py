@@ -27,8 +27,9 @@ from ctrl_world_ros.data.rig_from_episode import rig_record
 from ctrl_world_ros.rollout.command_buffer import CommandChunk
 from ctrl_world_ros.rollout.engine import ChunkPrediction
 from ctrl_world_ros.ros.node_config import WorldModelNodeConfig
-from ctrl_world_ros.ros.robot_interface import (
-    EpisodeStart, exit_process, latched_qos, RobotNode, RobotSetup, run_guarded, run_node)
+from ctrl_world_ros.ros.node_startup import exit_process, run_guarded, run_node
+from ctrl_world_ros.ros.robot_interface import EpisodeStart, RobotNode, RobotSetup
+from ctrl_world_ros.ros.topic_qos import latched_qos
 from ctrl_world_ros.ros.world_model_setup import (
     build_engine, load_initial_observation, load_world_model, robot_description)
 
@@ -133,7 +134,7 @@ class WorldModelNode(RobotNode):
 def main(args: Optional[Sequence[str]] = None) -> NoReturn:
     """Run the node until SIGINT / SIGTERM; exit with status 0, or 1 when it cannot start.
 
-    The process ends here (:func:`ctrl_world_ros.ros.robot_interface.exit_process`).
+    The process ends here (:func:`ctrl_world_ros.ros.node_startup.exit_process`).
     """
     exit_process(run_guarded(run_node, WorldModelNode, NODE_NAME, args))
 

@@ -39,7 +39,6 @@ from ctrl_world_ros.ros import conversions
 from ctrl_world_ros.ros.node_config import (
     camera_info_sibling, parameter_defaults, parameter_names, parameters_markdown,
     parameters_yaml, TOPIC_PRESETS, WorldModelNodeConfig)
-from ctrl_world_ros.ros.robot_interface import WarningThrottle
 from ctrl_world_ros.ros.world_model_setup import (
     default_history_indices, load_initial_observation, load_world_model, SetupError)
 
@@ -144,22 +143,6 @@ def test_conversions_round_trip():
     with pytest.raises(ValueError, match='unknown'):
         conversions.trajectory_chunk(JointTrajectory(joint_names=['panda_joint1']),
                                      ARM_JOINTS, 'fr3_finger_joint')
-
-
-def test_warning_throttle_counts_repeats_and_loses_none():
-    now = [0.0]
-    lines = []
-    throttle = WarningThrottle(lines.append, interval_s=1.0, clock=lambda: now[0])
-    for _ in range(5):
-        throttle.warn('full', 'queue full')
-    assert lines == ['queue full']
-    now[0] = 2.0
-    throttle.flush()
-    assert lines[-1].startswith('4 more like this')
-    throttle.warn('full', 'queue full')  # within 1 s of the flush: counted
-    now[0] = 3.5
-    throttle.warn('full', 'queue full')
-    assert lines[-1] == 'queue full (1 more like this in the last 1 s)'
 
 
 def test_history_indices_follow_the_reference_for_six_frames():
