@@ -36,7 +36,7 @@ def _import_official(args: argparse.Namespace) -> int:
 
 
 def _key_coverage(args: argparse.Namespace) -> int:
-    from ctrl_world_ros.model.official_import import coverage_report
+    from ctrl_world_ros.model.official_key_map import coverage_report
 
     report = coverage_report(text=not args.no_text)
     _print_json(report)
