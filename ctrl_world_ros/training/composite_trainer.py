@@ -29,6 +29,8 @@ from tqdm import tqdm
 from ctrl_world_ros.model.composite.checkpoint import load_composite, save_composite
 from ctrl_world_ros.model.composite.model import CompositeWorldModel
 from ctrl_world_ros.training.composite_data import CompositeSampler
+from ctrl_world_ros.training.step_checkpoints import (
+    restore_training_state, write_step_checkpoint)
 
 STATE_FILE = 'trainer_state.pt'
 
@@ -118,35 +120,6 @@ def latest_checkpoint(out: Path) -> Optional[Path]:
     return folders[-1] if folders else None
 
 
-def _save(out: Path, step: int, model: CompositeWorldModel, ema: CompositeWorldModel,
-          optimizer: torch.optim.Optimizer, config: CompositeTrainConfig,
-          metadata: Dict) -> Path:
-    folder = out / 'checkpoints' / f'step_{step:07d}'
-    partial = folder.with_name(folder.name + '.partial')
-    if partial.exists():
-        shutil.rmtree(partial)
-    save_composite(ema, partial, {**metadata, 'step': step, 'train_config': asdict(config)})
-    raw = {name: p.detach().cpu().contiguous() for name, p in model.named_parameters()}
-    torch.save({'step': step, 'optimizer': optimizer.state_dict(), 'weights': raw},
-               partial / STATE_FILE)
-    if folder.exists():
-        shutil.rmtree(folder)
-    partial.rename(folder)
-    return folder
-
-
-def _resume(folder: Path, model: CompositeWorldModel, ema: CompositeWorldModel,
-            optimizer: torch.optim.Optimizer) -> int:
-    state = torch.load(folder / STATE_FILE, map_location='cpu', weights_only=True)
-    with torch.no_grad():
-        named = dict(model.named_parameters())
-        for name, tensor in state['weights'].items():
-            named[name].copy_(tensor)
-        ema.load_state_dict(load_composite(folder).state_dict())
-    optimizer.load_state_dict(state['optimizer'])
-    return int(state['step'])
-
-
 def plot_losses(metrics_path: Path, out_png: Path) -> None:
     """Draw the training loss (smoothed) and the validation loss of ``metrics.jsonl``."""
     import matplotlib
@@ -195,7 +168,8 @@ def train_composite(model: CompositeWorldModel, train: CompositeSampler,
     step = 0
     latest = latest_checkpoint(out)
     if latest is not None:
-        step = _resume(latest, model, ema, optimizer)
+        step = restore_training_state(latest / STATE_FILE, model, optimizer)
+        ema.load_state_dict(load_composite(latest).state_dict())
     final = out / 'final'
     if step >= config.steps and (final / 'model.safetensors').is_file():
         return final
@@ -245,7 +219,10 @@ def train_composite(model: CompositeWorldModel, train: CompositeSampler,
                     ema, val_batches, config.seed)}) + '\n')
                 metrics.flush()
             if step % config.checkpoint_every == 0 or step == config.steps:
-                _save(out, step, model, ema, optimizer, config, metadata)
+                write_step_checkpoint(
+                    out, step, model, optimizer, STATE_FILE,
+                    lambda folder: save_composite(ema, folder, {
+                        **metadata, 'step': step, 'train_config': asdict(config)}))
                 plot_losses(out / 'metrics.jsonl', out / 'loss.png')
     finally:
         bar.close()

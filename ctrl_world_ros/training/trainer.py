@@ -37,6 +37,8 @@ from ctrl_world_ros.robot.validation import check_int
 from ctrl_world_ros.rollout.history import HistoryConfig
 from ctrl_world_ros.rollout.predictor import predict_future_latents
 from ctrl_world_ros.training.latent_cache import LatentCache
+from ctrl_world_ros.training.step_checkpoints import (
+    restore_training_state, write_step_checkpoint)
 from ctrl_world_ros.training.vae import learning_rate_at
 from ctrl_world_ros.training.windows import valid_currents, window_frames
 
@@ -207,37 +209,6 @@ def latest_checkpoint(out: Path) -> Optional[Path]:
     return complete[-1] if complete else None
 
 
-def _save(out: Path, step: int, model: CtrlWorldModel, ema: Optional[CtrlWorldModel],
-          optimizer: torch.optim.Optimizer, config: TrainConfig, metadata: Dict) -> Path:
-    folder = out / 'checkpoints' / f'step_{step:07d}'
-    partial = folder.with_name(folder.name + '.partial')
-    if partial.exists():
-        shutil.rmtree(partial)
-    save_checkpoint(ema if ema is not None else model, partial,
-                    metadata={**metadata, 'step': step, 'ema': ema is not None,
-                              'train_config': asdict(config)})
-    raw = {name: p.detach().cpu() for name, p in model.named_parameters()}
-    torch.save({'step': step, 'optimizer': optimizer.state_dict(), 'weights': raw},
-               partial / STATE_FILE)
-    if folder.exists():
-        shutil.rmtree(folder)
-    partial.rename(folder)
-    return folder
-
-
-def _resume(folder: Path, model: CtrlWorldModel, ema: Optional[CtrlWorldModel],
-            optimizer: torch.optim.Optimizer) -> int:
-    state = torch.load(folder / STATE_FILE, map_location='cpu', weights_only=True)
-    with torch.no_grad():
-        named = dict(model.named_parameters())
-        for name, tensor in state['weights'].items():
-            named[name].copy_(tensor)
-        if ema is not None:
-            ema.load_state_dict(load_checkpoint(folder).state_dict())
-    optimizer.load_state_dict(state['optimizer'])
-    return int(state['step'])
-
-
 def _update_ema(targets: Sequence[torch.Tensor], sources: Sequence[torch.Tensor],
                 decay: float) -> None:
     with torch.no_grad():
@@ -323,7 +294,9 @@ def train_world_model(model: CtrlWorldModel, cache: LatentCache, out, config: Tr
     step = 0
     resume_from = latest_checkpoint(out)
     if resume_from is not None:
-        step = _resume(resume_from, model, ema, optimizer)
+        step = restore_training_state(resume_from / STATE_FILE, model, optimizer)
+        if ema is not None:
+            ema.load_state_dict(load_checkpoint(resume_from).state_dict())
     mc = model.config
     sampler = WindowSampler(cache, cache.episodes_of_split('train') or list(
         range(cache.num_episodes)), config.history_indices, mc.num_future,
@@ -392,7 +365,12 @@ def train_world_model(model: CtrlWorldModel, cache: LatentCache, out, config: Tr
             with open(log_path, 'a') as stream:
                 stream.write(json.dumps(record) + '\n')
         if step % config.checkpoint_every == 0 or step == config.steps:
-            _save(out, step, model, ema, optimizer, config, metadata)
+            write_step_checkpoint(
+                out, step, model, optimizer, STATE_FILE,
+                lambda folder: save_checkpoint(
+                    ema if ema is not None else model, folder,
+                    metadata={**metadata, 'step': step, 'ema': ema is not None,
+                              'train_config': asdict(config)}))
     bar.close()
     final = out / 'final'
     if parallel.main:
