@@ -141,3 +141,52 @@ def test_a_let_go_object_lands_on_the_surface_both_views_agree_on(scene):
     landed = support_height(memory, valid, cameras, rig.on_flange, xy, 0.1, size)
     assert abs(landed - 0.05) <= SUPPORT_STEP + 1e-9
     assert support_height(memory, valid, cameras, rig.on_flange, xy, 0.02, size) <= 0.02
+
+
+def _box_views(rig, cameras, centre, edge, sides, top, views=3, height=96, width=160):
+    """Return a table memory [V, H, W, 3] showing a box on the table (z-buffered).
+
+    The box stands on the table at ``centre`` [2] (m), ``edge`` m on a side; its four sides
+    are painted ``sides``, its top ``top``.
+    """
+    memory = np.empty((views, height, width, 3), np.uint8)
+    memory[:] = TABLE
+    half = edge / 2.0
+    steps = np.linspace(-half, half, 80)
+    a, b = (grid.ravel() for grid in np.meshgrid(steps, steps))
+    lift = (b + half)  # a side's height above the table
+    faces = [(np.stack([a, b, np.full_like(a, edge)], -1), top)]
+    for axis in (0, 1):
+        for sign in (-half, half):
+            points = np.stack([a, a, lift], -1)
+            points[:, axis] = sign
+            faces.append((points, sides))
+    for view, camera in enumerate(cameras):
+        if rig.on_flange[view]:
+            continue
+        depth_buffer = np.full((height, width), np.inf)
+        for points, colour in faces:
+            world = points + np.array([centre[0], centre[1], 0.0])
+            uv, depth = project_points(camera, world)
+            uv = np.round(uv).astype(int)
+            inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (
+                uv[:, 1] < height)
+            for (u, v), d in zip(uv[inside], depth[inside]):
+                if d < depth_buffer[v, u]:
+                    depth_buffer[v, u] = d
+                    memory[view, v, u] = colour
+    return memory
+
+
+def test_a_block_let_go_just_above_another_lands_on_its_top(scene):
+    rig, point, flange = scene
+    cameras = rig.at(flange)
+    xy = point[:2]
+    edge, size = 0.05, 0.04
+    memory = _box_views(rig, cameras, xy, edge, sides=(20, 60, 150), top=(40, 100, 240))
+    valid = np.ones(memory.shape[:3], bool)
+    # let go with its bottom 1.2 cm above the box: it lands on the top, not the table
+    landed = support_height(memory, valid, cameras, rig.on_flange, xy, edge + 0.012, size)
+    assert abs(landed - edge) <= SUPPORT_STEP + 1e-9
+    # let go high above it, the search keeps to the lowest surface the views agree on
+    assert support_height(memory, valid, cameras, rig.on_flange, xy, 0.15, size) < edge

@@ -15,9 +15,10 @@ change gate. Here the robot's own knowledge moves it:
   the flange shows a cube of the object's size and median colour at the grasp point;
 * at the release: it falls straight down onto the surface below (:func:`support_height`:
   the lowest height at which the two fixed views agree on the colours over the middle of
-  its footprint; the table, a bowl's floor, the top of a block), the background memory
-  takes it there, and the later frames show it there in front of all but the arm until the
-  next grasp.
+  its footprint, the table or a bowl's floor; or, just below the object let go, the top
+  of a solid whose faces the views see differently, a block it is stacked on), the
+  background memory takes it there, and the later frames show it there in front of all
+  but the arm until the next grasp.
 
 Plain numpy + OpenCV; what the layer needs is what a robot has: the published frames, the
 background memory, the grasp point from FK and the rig calibration.
@@ -52,6 +53,17 @@ SUPPORT_STEP = 0.005
 SUPPORT_MARGIN = 5.0
 """How much more (mean RGB distance, 0-255 scale) the two fixed views may disagree at a
 lower height than at the height they agree on best, for the lower one to be the surface."""
+
+TOP_WINDOW = 0.015
+"""How far below the object let go (m) the top of a solid under it is looked for."""
+
+TOP_MARGIN = 20.0
+"""How much more (mean RGB distance) the views may disagree on a solid's top than at the
+height they agree on best."""
+
+TOP_PEAK = 10.0
+"""How much more (mean RGB distance) the views must disagree somewhere between the lowest
+surface and a solid's top (inside the solid they see different faces) than on the top."""
 
 
 @dataclass(frozen=True)
@@ -163,11 +175,19 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     A surface is where the first two fixed views agree: at each height from the table (0)
     up to ``highest`` (step :data:`SUPPORT_STEP`), a 5 x 5 grid of points over the middle
     of the object's footprint (``size`` / 2 across) is projected into both views, and the
-    background memory's colours there are compared (mean RGB distance). Inside a solid object (a
-    block under the hand) the views see its different faces; on its top, on a bowl's
-    floor, on the table they see the same points. The lowest height whose disagreement is
-    within :data:`SUPPORT_MARGIN` of the least is the surface (0 when fewer than two fixed
-    views see the footprint).
+    background memory's colours there are compared (mean RGB distance). Inside a solid
+    object (a block under the hand) the views see its different faces; on its top, on a
+    bowl's floor, on the table they see the same points. The surface is the lowest height
+    whose disagreement is within :data:`SUPPORT_MARGIN` of the least (the table, a bowl's
+    floor), unless a solid's top lies just below the object let go: the best-agreeing
+    height within :data:`TOP_WINDOW` of ``highest``, above the lowest one and below
+    ``highest`` (a minimum, not a disagreement still falling at the object), within
+    :data:`TOP_MARGIN` of the least, with a disagreement at least :data:`TOP_PEAK` higher
+    somewhere between the two (the solid's inside), and seen in both views on something
+    other than what surrounds the footprint (:func:`_seen_on_an_object`). The sides of
+    a plain block look alike in both views at table height, so without that test a block
+    stacked on it would sink to the table. 0 when fewer than two fixed views see the
+    footprint.
 
     Args:
         memory: [V, H, W, 3] uint8 the background memory.
@@ -175,7 +195,7 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
         cameras: each view's calibration (model size).
         on_flange: per view, whether its camera rides on the flange.
         xy: [2] the point in the base frame, m.
-        highest: the highest surface to consider, m.
+        highest: the highest surface to consider, m (where the object's bottom is).
         size: the object's width, m.
 
     """
@@ -187,10 +207,10 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     grid = np.stack(np.meshgrid(offsets, offsets), axis=-1).reshape(-1, 2) + np.asarray(
         xy, np.float64)[:2]
     levels = np.arange(0.0, max(float(highest), 0.0) + 1e-9, SUPPORT_STEP)
-    disagreement = []
+    disagreement, pixels = [], []
     for level in levels:
         points = np.concatenate([grid, np.full((len(grid), 1), level)], axis=1)
-        colours, seen = [], np.ones(len(grid), bool)
+        colours, seen, level_pixels = [], np.ones(len(grid), bool), []
         for view in views:
             uv = np.round(project_points(cameras[view], points)[0]).astype(int)
             inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (
@@ -198,13 +218,42 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
             uv = np.clip(uv, 0, [width - 1, height - 1])
             seen &= inside & memory_valid[view][uv[:, 1], uv[:, 0]]
             colours.append(memory[view][uv[:, 1], uv[:, 0]].astype(np.float32))
+            level_pixels.append(uv)
+        pixels.append(level_pixels)
         disagreement.append(float(np.linalg.norm(colours[0] - colours[1], axis=-1)[
             seen].mean()) if seen.sum() >= len(grid) // 2 else np.inf)
     disagreement = np.asarray(disagreement)
     if not np.isfinite(disagreement).any():
         return 0.0
-    good = disagreement <= disagreement.min() + SUPPORT_MARGIN
-    return float(levels[np.argmax(good)])
+    least = disagreement.min()
+    lowest = int(np.argmax(disagreement <= least + SUPPORT_MARGIN))
+    start = int(np.searchsorted(levels, levels[-1] - TOP_WINDOW - 1e-9))
+    top = start + int(np.argmin(disagreement[start:]))
+    if lowest < top < len(levels) - 1 and disagreement[top] <= least + TOP_MARGIN and \
+            disagreement[lowest:top].max() >= disagreement[top] + TOP_PEAK and all(
+                _seen_on_an_object(memory[view], cameras[view], pixels[top][index],
+                                   np.append(np.asarray(xy, np.float64)[:2], levels[top]), size)
+                for index, view in enumerate(views)):
+        return float(levels[top])
+    return float(levels[lowest])
+
+
+def _seen_on_an_object(image: np.ndarray, camera: CameraCalibration, uv: np.ndarray,
+                       point: np.ndarray, size: float) -> bool:
+    """Whether the pixels ``uv`` [N, 2] of ``image`` [H, W, 3] show an object, not the table.
+
+    Their median distance from the image inpainted over a disk about ``point``'s
+    projection (radius :data:`EXTENT` times ``size`` m at its depth) exceeds
+    :data:`COLOUR_THRESHOLD`, as an object's pixels do in :func:`find_held_object`.
+    """
+    height, width = image.shape[:2]
+    centre, depth = project_points(camera, point)
+    radius = EXTENT * camera.fx * size / max(float(depth), 1e-3)
+    region = _disk((height, width), centre, radius)
+    background = cv2.inpaint(image, region.astype(np.uint8), 3, cv2.INPAINT_TELEA)
+    distance = np.linalg.norm(image[uv[:, 1], uv[:, 0]].astype(np.float32)
+                              - background[uv[:, 1], uv[:, 0]].astype(np.float32), axis=-1)
+    return bool(np.median(distance) > COLOUR_THRESHOLD)
 
 
 def _shifted(image: np.ndarray, offset: np.ndarray) -> np.ndarray:
