@@ -24,6 +24,8 @@ LIVELINESS_POLICIES = ('system_default', 'automatic', 'manual_by_topic', 'unknow
                        'best_available')
 INFINITE_NS = 2 ** 63 - 1
 _DURATIONS = ('deadline', 'lifespan', 'liveliness_lease_duration')
+OUTPUT_QUEUE_MIN_DEPTH = 30
+"""Least queue depth of a robot node's observation outputs (:func:`output_queue_depth`)."""
 
 
 @dataclass(frozen=True)
@@ -102,6 +104,15 @@ class QosProfile:
     def as_dict(self) -> Dict[str, Any]:
         """Return the fields as a plain dict."""
         return asdict(self)
+
+
+def output_queue_depth(chunk_steps: int) -> int:
+    """Return the depth a robot node's observation outputs offer: two chunks' steps, >= 30.
+
+    The nodes publish them reliable, volatile, keep last this many
+    (``ros/topic_qos.py``); an imagined twin (``rollout/replay.py``) records the same.
+    """
+    return max(2 * chunk_steps, OUTPUT_QUEUE_MIN_DEPTH)
 
 
 def _duration(nanoseconds: int) -> Dict[str, int]:

@@ -33,7 +33,7 @@ from ctrl_world_ros.bag.episode_metadata import EpisodeMetadata
 from ctrl_world_ros.bag.episode_reader import EpisodeReader, stamp_ns, TopicInfo
 from ctrl_world_ros.bag.episode_writer import EpisodeWriter
 from ctrl_world_ros.bag.playback import resolve_bag_path
-from ctrl_world_ros.bag.qos import QosProfile
+from ctrl_world_ros.bag.qos import output_queue_depth, QosProfile
 from ctrl_world_ros.bag.topics import (
     CAMERA_INFO_TYPE, CLOCK_TYPE, IMAGE_TYPE, JOINT_STATE_TYPE, POSE_STAMPED_TYPE,
     resolve_topics, TOPIC_PRESETS, TopicNames)
@@ -50,8 +50,6 @@ from ctrl_world_ros.rollout.settings import check_choice, ImaginationSettings
 
 TWIN_SUFFIX = '.imagined.mcap'
 TOPIC_PRESET_CHOICES = ('auto', *TOPIC_PRESETS)
-OUTPUT_QUEUE_MIN_DEPTH = 30
-"""As the node: outputs are offered reliable, keep last max(2 * chunk_steps, 30)."""
 SETTINGS_ATTACHMENT = 'replay_actions.yaml'
 
 
@@ -309,7 +307,7 @@ class ImaginedStepWriter:
         self._topics = topics
         self._description = description
         self._names = list(description.joint_names) + [description.gripper_joint_name]
-        offered = QosProfile(depth=max(2 * chunk_steps, OUTPUT_QUEUE_MIN_DEPTH))
+        offered = QosProfile(depth=output_queue_depth(chunk_steps))  # as the node offers
         outputs = [(name, IMAGE_TYPE) for name in topics.images]
         outputs += [(name, CAMERA_INFO_TYPE) for name in topics.camera_infos]
         outputs += [(topics.joint_states, JOINT_STATE_TYPE),

@@ -109,15 +109,22 @@ def exit_process(code: int) -> NoReturn:
     exit_now(code)
 
 
-def start_node(node_class: Callable[[], Node], node_name: str) -> Tuple[Optional[Node], int]:
-    """Construct a node after ``rclpy.init``; return (node, 0), or (None, exit status).
+def start_node(node_class: Callable[[], Node], node_name: str,
+               executor_class: Callable[[], Executor]
+               ) -> Tuple[Optional[Node], Optional[Executor], int]:
+    """Construct a node and its executor after ``rclpy.init``; return (node, executor, 0).
 
     A :class:`SetupError` or another exception at start-up is logged as fatal (status
-    1); SIGINT / SIGTERM during the start-up is a clean shutdown (status 0). Without a
-    node, rclpy is shut down.
+    1); SIGINT / SIGTERM during the start-up, until the executor holds the node, is a clean
+    shutdown (status 0). Either way (None, None, status) is returned, the node (if made)
+    destroyed and rclpy shut down.
     """
+    node = None
     try:
-        return node_class(), 0
+        node = node_class()
+        executor = executor_class()
+        executor.add_node(node)
+        return node, executor, 0
     except SetupError as error:
         rclpy.logging.get_logger(node_name).fatal(f'cannot start: {error}')
         code = 1
@@ -129,14 +136,16 @@ def start_node(node_class: Callable[[], Node], node_name: str) -> Tuple[Optional
             rclpy.logging.get_logger(node_name).fatal(
                 f'cannot start: {type(error).__name__}: {error}')
             code = 1
+    if node is not None:
+        node.destroy_node()
     rclpy.try_shutdown()
-    return None, code
+    return None, None, code
 
 
 @contextmanager
 def serving(node: Node, executor: Executor,
             shutdown_timeout_s: Optional[float] = None) -> Iterator[None]:
-    """Spin ``node`` (added to ``executor``) in the block; then destroy it, shut rclpy down.
+    """Spin ``node`` (on ``executor``, from start_node) in the block; then destroy it, shut down.
 
     SIGINT / SIGTERM in the block is a clean shutdown (the exception is swallowed); the
     node is destroyed, the executor shut down (waiting at most ``shutdown_timeout_s``; None:
@@ -165,11 +174,10 @@ def run_node(node_class: Callable[[], Node], node_name: str,
     also during start-up. A node's ``main`` hands the status to :func:`exit_process`.
     """
     rclpy.init(args=args)
-    node, code = start_node(node_class, node_name)
+    node, executor, code = start_node(node_class, node_name,
+                                      lambda: MultiThreadedExecutor(num_threads=3))
     if node is None:
         return code
-    executor = MultiThreadedExecutor(num_threads=3)
-    executor.add_node(node)
     with serving(node, executor, SHUTDOWN_WAIT_S):
         spin_until_shutdown(executor, node.context)
     return 0

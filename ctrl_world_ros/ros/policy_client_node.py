@@ -464,12 +464,10 @@ def run(args: Optional[Sequence[str]] = None, policy: Optional[Policy] = None) -
     ``policy`` runs a policy object instead of the ``policy`` parameter's spec.
     """
     rclpy.init(args=args)
-    node, code = start_node(lambda: PolicyClientNode(policy), NODE_NAME)
+    node, executor, code = start_node(lambda: PolicyClientNode(policy), NODE_NAME,
+                                      SingleThreadedExecutor)
     if node is None:
         return code
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    code = 0
     node.start()
     with serving(node, executor):
         if node.config.exit_when_done:

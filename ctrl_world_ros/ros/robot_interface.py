@@ -55,7 +55,7 @@ from trajectory_msgs.msg import JointTrajectory
 import yaml
 
 from ctrl_world_ros.bag.episode_metadata import EpisodeMetadata
-from ctrl_world_ros.bag.qos import QosProfile
+from ctrl_world_ros.bag.qos import output_queue_depth, QosProfile
 from ctrl_world_ros.bag.recovery import recover_folder
 from ctrl_world_ros.robot.actions import CONTROL_HZ, NS_PER_S, step_time_ns
 from ctrl_world_ros.robot.description import gripper_to_finger, RobotDescription
@@ -67,8 +67,7 @@ from ctrl_world_ros.ros.episode_recorder import EpisodeRecorder, RecordedTopic
 from ctrl_world_ros.ros.node_config import (
     resolve_record_folder, RobotNodeConfig, SetupError, VIEWS)
 from ctrl_world_ros.ros.node_startup import declare_config, print_to_stderr, SHUTDOWN_WAIT_S
-from ctrl_world_ros.ros.topic_qos import (
-    command_qos, message_type_name, output_qos, output_queue_depth)
+from ctrl_world_ros.ros.topic_qos import command_qos, message_type_name, output_qos
 from ctrl_world_ros.ros.warning_throttle import WarningThrottle
 
 POLL_PERIOD_S = 0.02

@@ -2,17 +2,11 @@
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-OUTPUT_QUEUE_MIN_DEPTH = 30
-"""Least depth of an output publisher's queue (:func:`output_queue_depth`)."""
-
-
-def output_queue_depth(chunk_steps: int) -> int:
-    """Return the depth of every output publisher: two chunks' worth of steps, at least 30."""
-    return max(2 * chunk_steps, OUTPUT_QUEUE_MIN_DEPTH)
-
 
 def output_qos(depth: int) -> QoSProfile:
     """Return the QoS of the observation outputs: reliable, volatile, keep last ``depth``.
+
+    ``depth`` is ``ctrl_world_ros.bag.qos.output_queue_depth(chunk_steps)``.
 
     A reliable publisher serves best-effort (sensor-data) subscribers and reliable ones.
     """
