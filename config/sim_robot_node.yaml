@@ -4,37 +4,10 @@
 # Use: --ros-args --params-file config/sim_robot_node.yaml
 sim_robot_node:
   ros__parameters:
-    # task of the episodes ~/reset starts (dynamic: read at every reset): one of
-    # 'pick_place', 'pick_place_size', 'pick_place_spatial', 'pick_place_unseen',
-    # 'place_on_towel', 'push_to_region', 'stack'
-    task: pick_place
-    # random seed of the episodes ~/reset starts (dynamic: read at every reset): an
-    # integer >= 0, or -1 = the previous episode's seed + 1 (0 for the first episode)
-    seed: -1
-    # MuJoCo physics steps per 1/15 s control step, 4 .. 256
-    physics_substeps: 32
-    # arm tracking calibration JSON ('' = the shipped one, fitted to the lag of the real
-    # DROID arm)
-    calibration: ''
-    # test / debug aid: wall-clock wait, s, before every simulated control step, making a
-    # chunk slow on purpose (SIGINT / SIGTERM still stop it at once; 0 = none)
-    sim_step_delay_s: 0.0
-    # uniform noise on the reset joint positions, +- rad (0 .. 0.3), drawn from the
-    # episode seed
-    reset_joint_noise: 0.0
     # arm model: 'fr3' or 'panda' (joint limits)
     robot_model: fr3
     # joint and link name prefix; 'auto' = '<robot_model>_' (e.g. 'fr3_'), '' = no prefix
     joint_prefix: auto
-    # control steps per simulated chunk (15 = 1 s at 15 Hz): commands are buffered and a
-    # chunk is simulated, then published, as the world-model node does (1 = every command
-    # step is simulated when it arrives)
-    chunk_steps: 15
-    # a partial chunk is simulated after this long (wall clock, s) without commands
-    chunk_timeout_s: 0.5
-    # bound on the command steps waiting to be simulated; further commands are refused
-    # with a warning
-    max_queued_steps: 150
     # joint velocity units of the commands: 'droid' (normalised, [-1, 1], 0.2 rad per step
     # per unit) or 'rad_s'
     velocity_units: droid
@@ -43,13 +16,6 @@ sim_robot_node:
     max_episode_steps: 0
     # encoding of the published images: 'rgb8' or 'bgra8' (what the ZED wrapper publishes)
     image_encoding: rgb8
-    # rendered (published) image height, px, 8 .. 4096
-    output_height: 192
-    # rendered (published) image width, px, 8 .. 4096
-    output_width: 320
-    # publish a chunk's steps 1/15 s apart in wall-clock time (false = as a burst as soon
-    # as the chunk is simulated)
-    realtime_pacing: false
     # simulated time of the first episode's step 0, s (sim time never goes back)
     sim_epoch_s: 0.0
     # wall-clock period, s, at which /clock repeats the current sim time while no chunk is
@@ -73,9 +39,6 @@ sim_robot_node:
     action_topic: ''
     # input trajectory_msgs/JointTrajectory: a whole chunk of <= chunk_steps steps
     action_chunk_topic: ''
-    # output std_msgs/String (transient local): the episode's instruction, published at
-    # every reset
-    instruction_topic: ''
     # output sensor_msgs/Image of view exterior_1
     exterior_1_image_topic: ''
     # output sensor_msgs/Image of view exterior_2
@@ -94,6 +57,43 @@ sim_robot_node:
     cartesian_pose_topic: ''
     # output rosgraph_msgs/Clock: the simulated time
     clock_topic: ''
+    # task of the episodes ~/reset starts (dynamic: read at every reset): one of
+    # 'pick_place', 'pick_place_size', 'pick_place_spatial', 'pick_place_unseen',
+    # 'place_on_towel', 'push_to_region', 'stack'
+    task: pick_place
+    # random seed of the episodes ~/reset starts (dynamic: read at every reset): an
+    # integer >= 0, or -1 = the previous episode's seed + 1 (0 for the first episode)
+    seed: -1
+    # MuJoCo physics steps per 1/15 s control step, 4 .. 256
+    physics_substeps: 32
+    # arm tracking calibration JSON ('' = the shipped one, fitted to the lag of the real
+    # DROID arm)
+    calibration: ''
+    # test / debug aid: wall-clock wait, s, before every simulated control step, making a
+    # chunk slow on purpose (SIGINT / SIGTERM still stop it at once; 0 = none)
+    sim_step_delay_s: 0.0
+    # uniform noise on the reset joint positions, +- rad (0 .. 0.3), drawn from the
+    # episode seed
+    reset_joint_noise: 0.0
+    # control steps per simulated chunk (15 = 1 s at 15 Hz): commands are buffered and a
+    # chunk is simulated, then published, as the world-model node does (1 = every command
+    # step is simulated when it arrives)
+    chunk_steps: 15
+    # a partial chunk is simulated after this long (wall clock, s) without commands
+    chunk_timeout_s: 0.5
+    # bound on the command steps waiting to be simulated; further commands are refused
+    # with a warning
+    max_queued_steps: 150
+    # rendered (published) image height, px, 8 .. 4096
+    output_height: 192
+    # rendered (published) image width, px, 8 .. 4096
+    output_width: 320
+    # publish a chunk's steps 1/15 s apart in wall-clock time (false = as a burst as soon
+    # as the chunk is simulated)
+    realtime_pacing: false
+    # output std_msgs/String (transient local): the episode's instruction, published at
+    # every reset
+    instruction_topic: ''
     # output std_msgs/Bool (transient local): whether the task is fulfilled, every step
     success_topic: ~/success
     # output std_msgs/String (transient local): JSON of the ground-truth checks, every

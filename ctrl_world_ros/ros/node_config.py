@@ -1,9 +1,10 @@
 """Settings of the robot nodes: typed, frozen dataclasses = the ROS parameters (no rclpy).
 
-:class:`RobotNodeConfig` is the base of every node's settings: it coerces the ROS parameter
-types, validates the settings the robot nodes share (robot, command batching, outputs,
-topics) and derives from the dataclass fields the parameter names, defaults, descriptions,
-the ROS parameters YAML file and the Markdown parameter table of the node's doc.
+:class:`RobotNodeConfig` is the base of every robot node's settings: it declares the
+parameters the robot nodes share (robot, commands, outputs, recording, topics), coerces the
+ROS parameter types, validates the shared settings and derives from the dataclass fields
+the parameter names, defaults, descriptions, the ROS parameters YAML file and the Markdown
+parameter table of the node's doc.
 :class:`WorldModelNodeConfig` is the world-model node's: the single source of truth for its
 parameter names, defaults and descriptions: the node declares one ROS parameter per field
 (with the field's description), ``config/world_model_node.yaml`` lists every field, and
@@ -87,73 +88,6 @@ def resolve_record_folder(value: str,
 def param(default: Any, description: str) -> Any:
     """Return a dataclass field that is one ROS parameter: its default and description."""
     return field(default=default, metadata={'description': description})
-
-
-_SHARED_PARAMETERS: Mapping[str, Tuple[Any, str]] = MappingProxyType({
-    'robot_model': ('fr3', "arm model: 'fr3' or 'panda' (joint limits)"),
-    'joint_prefix': (
-        AUTO_PREFIX, "joint and link name prefix; 'auto' = '<robot_model>_' (e.g. 'fr3_'), "
-        "'' = no prefix"),
-    'velocity_units': (
-        'droid', "joint velocity units of the commands: 'droid' (normalised, [-1, 1], "
-        "0.2 rad per step per unit) or 'rad_s'"),
-    'max_episode_steps': (
-        0, 'control steps after which the episode stops accepting commands until '
-        '~/reset (0 = no limit)'),
-    'image_encoding': (
-        'rgb8', "encoding of the published images: 'rgb8' or 'bgra8' (what the ZED wrapper "
-        'publishes)'),
-    'sim_epoch_s': (
-        0.0, "simulated time of the first episode's step 0, s (sim time never goes back)"),
-    'idle_clock_period_s': (
-        0.1, 'wall-clock period, s, at which /clock repeats the current sim time while no '
-        'chunk is published (for late-joining use_sim_time clients; 0 = off)'),
-    'record_folder': (
-        DEFAULT_RECORD_FOLDER, 'folder of the per-episode MCAP files, created if needed; '
-        "$ROS_HOME is the ROS_HOME environment variable ('~/.ros' when unset, as for ROS "
-        "logs) and ~ the home folder ('' = no recording)"),
-    'recover_episodes': (
-        True, 'at start-up, recover in place the unclosed episode files (of a killed node) '
-        'found in record_folder and log what was kept and dropped; files that a running '
-        'node is recording are left alone'),
-    'topic_preset': (
-        'droid', "names of the topics left empty: 'droid' or 'zed' (ZED-wrapper camera "
-        'names)'),
-    'joint_velocity_topic': (
-        '', 'input std_msgs/Float64MultiArray [7]: one step of joint velocities'),
-    'gripper_topic': (
-        '', 'input std_msgs/Float64MultiArray [1]: gripper position, 0 open .. 1 closed'),
-    'action_topic': (
-        '', 'input std_msgs/Float64MultiArray [8]: DROID action (7 velocities + gripper)'),
-    'action_chunk_topic': (
-        '', 'input trajectory_msgs/JointTrajectory: a whole chunk of <= chunk_steps steps'),
-    'exterior_1_image_topic': ('', 'output sensor_msgs/Image of view exterior_1'),
-    'exterior_2_image_topic': ('', 'output sensor_msgs/Image of view exterior_2'),
-    'wrist_image_topic': ('', 'output sensor_msgs/Image of the wrist view'),
-    'exterior_1_camera_info_topic': (
-        '', "output sensor_msgs/CameraInfo of exterior_1 ('' = camera_info beside the image)"),
-    'exterior_2_camera_info_topic': (
-        '', "output sensor_msgs/CameraInfo of exterior_2 ('' = camera_info beside the image)"),
-    'wrist_camera_info_topic': (
-        '', "output sensor_msgs/CameraInfo of the wrist view ('' = camera_info beside the "
-        'image)'),
-    'joint_states_topic': (
-        '', 'output sensor_msgs/JointState: 7 arm joints + the finger joint'),
-    'cartesian_pose_topic': (
-        '', 'output geometry_msgs/PoseStamped: the flange pose in the base frame'),
-    'clock_topic': ('', 'output rosgraph_msgs/Clock: the simulated time'),
-})
-
-
-def shared(name: str) -> Any:
-    """Return the field of a parameter every robot node has, with the same default and text.
-
-    Every robot node's settings must also have ``chunk_steps``, ``chunk_timeout_s``,
-    ``max_queued_steps``, ``realtime_pacing``, ``output_height``, ``output_width`` and
-    ``instruction_topic``, whose descriptions differ between the nodes.
-    """
-    default, description = _SHARED_PARAMETERS[name]
-    return param(default, description)
 
 
 class ParameterTable:
@@ -254,18 +188,76 @@ class ParameterTable:
 
 @dataclass(frozen=True)
 class RobotNodeConfig(ParameterTable):
-    """Base of the robot nodes' settings; each field of a subclass is one ROS parameter.
+    """Base of the robot nodes' settings; each field of it and of a subclass is one ROS parameter.
 
-    A subclass is a frozen dataclass whose fields are made with :func:`param` or
-    :func:`shared`; the field descriptions are the parameter descriptions. On construction
-    the ROS parameter types are coerced (ints for doubles, empty lists) and every field is
-    validated (:meth:`_check` is the subclass's part), raising ValueError quoting the bad
-    value. Every robot node has the fields of :func:`shared` plus ``chunk_steps``,
-    ``chunk_timeout_s``, ``max_queued_steps``, ``realtime_pacing``, ``output_height``,
-    ``output_width`` and ``instruction_topic``.
+    Its fields are the parameters every robot node has, with one name, default and
+    description. A subclass is a frozen dataclass whose own fields are made with
+    :func:`param`; the field descriptions are the parameter descriptions. It must have
+    ``chunk_steps``, ``chunk_timeout_s``, ``max_queued_steps``, ``realtime_pacing``,
+    ``output_height``, ``output_width`` and ``instruction_topic``, whose descriptions differ
+    between the nodes. On construction the ROS parameter types are coerced (ints for
+    doubles, empty lists) and every field is validated (:meth:`_check` is the subclass's
+    part), raising ValueError quoting the bad value.
     """
 
     CHOICES: ClassVar[Mapping[str, Tuple[str, ...]]] = SHARED_CHOICES
+
+    # robot
+    robot_model: str = param('fr3', "arm model: 'fr3' or 'panda' (joint limits)")
+    joint_prefix: str = param(
+        AUTO_PREFIX, "joint and link name prefix; 'auto' = '<robot_model>_' (e.g. 'fr3_'), "
+        "'' = no prefix")
+    # commands
+    velocity_units: str = param(
+        'droid', "joint velocity units of the commands: 'droid' (normalised, [-1, 1], "
+        "0.2 rad per step per unit) or 'rad_s'")
+    max_episode_steps: int = param(
+        0, 'control steps after which the episode stops accepting commands until '
+        '~/reset (0 = no limit)')
+    # outputs
+    image_encoding: str = param(
+        'rgb8', "encoding of the published images: 'rgb8' or 'bgra8' (what the ZED wrapper "
+        'publishes)')
+    sim_epoch_s: float = param(
+        0.0, "simulated time of the first episode's step 0, s (sim time never goes back)")
+    idle_clock_period_s: float = param(
+        0.1, 'wall-clock period, s, at which /clock repeats the current sim time while no '
+        'chunk is published (for late-joining use_sim_time clients; 0 = off)')
+    record_folder: str = param(
+        DEFAULT_RECORD_FOLDER, 'folder of the per-episode MCAP files, created if needed; '
+        "$ROS_HOME is the ROS_HOME environment variable ('~/.ros' when unset, as for ROS "
+        "logs) and ~ the home folder ('' = no recording)")
+    recover_episodes: bool = param(
+        True, 'at start-up, recover in place the unclosed episode files (of a killed node) '
+        'found in record_folder and log what was kept and dropped; files that a running '
+        'node is recording are left alone')
+    # topics
+    topic_preset: str = param(
+        'droid', "names of the topics left empty: 'droid' or 'zed' (ZED-wrapper camera "
+        'names)')
+    joint_velocity_topic: str = param(
+        '', 'input std_msgs/Float64MultiArray [7]: one step of joint velocities')
+    gripper_topic: str = param(
+        '', 'input std_msgs/Float64MultiArray [1]: gripper position, 0 open .. 1 closed')
+    action_topic: str = param(
+        '', 'input std_msgs/Float64MultiArray [8]: DROID action (7 velocities + gripper)')
+    action_chunk_topic: str = param(
+        '', 'input trajectory_msgs/JointTrajectory: a whole chunk of <= chunk_steps steps')
+    exterior_1_image_topic: str = param('', 'output sensor_msgs/Image of view exterior_1')
+    exterior_2_image_topic: str = param('', 'output sensor_msgs/Image of view exterior_2')
+    wrist_image_topic: str = param('', 'output sensor_msgs/Image of the wrist view')
+    exterior_1_camera_info_topic: str = param(
+        '', "output sensor_msgs/CameraInfo of exterior_1 ('' = camera_info beside the image)")
+    exterior_2_camera_info_topic: str = param(
+        '', "output sensor_msgs/CameraInfo of exterior_2 ('' = camera_info beside the image)")
+    wrist_camera_info_topic: str = param(
+        '', "output sensor_msgs/CameraInfo of the wrist view ('' = camera_info beside the "
+        'image)')
+    joint_states_topic: str = param(
+        '', 'output sensor_msgs/JointState: 7 arm joints + the finger joint')
+    cartesian_pose_topic: str = param(
+        '', 'output geometry_msgs/PoseStamped: the flange pose in the base frame')
+    clock_topic: str = param('', 'output rosgraph_msgs/Clock: the simulated time')
 
     def __post_init__(self):
         """Coerce the ROS parameter types and validate every field."""
@@ -310,11 +302,21 @@ class RobotNodeConfig(ParameterTable):
                                                   for name in TOPIC_FIELDS})
 
 
+def shared(name: str) -> Any:
+    """Return a new field with the default and description of robot-node parameter ``name``.
+
+    For a node that has some of :class:`RobotNodeConfig`'s parameters without being one.
+    """
+    item = next(item for item in fields(RobotNodeConfig) if item.name == name)
+    return param(item.default, item.metadata['description'])
+
+
 @dataclass(frozen=True)
 class WorldModelNodeConfig(RobotNodeConfig):
     """Every setting of the world-model node; each field is one ROS parameter.
 
-    The field descriptions (``dataclasses.fields(...)[i].metadata['description']``) are the
+    The parameters every robot node has (:class:`RobotNodeConfig`'s) come first. The field
+    descriptions (``dataclasses.fields(...)[i].metadata['description']``) are the
     parameter descriptions. Validation happens on construction and raises ValueError
     quoting the bad value.
     """
@@ -355,9 +357,6 @@ class WorldModelNodeConfig(RobotNodeConfig):
     sampler_step_delay_s: float = param(
         0.0, 'test / debug aid: wall-clock wait, s, before every sampler step, making a '
         'prediction slow on purpose (SIGINT / SIGTERM still stop it at once; 0 = none)')
-    # robot
-    robot_model: str = shared('robot_model')
-    joint_prefix: str = shared('joint_prefix')
     # commands
     chunk_steps: int = param(15, 'control steps per predicted chunk (15 = 1 s at 15 Hz)')
     chunk_timeout_s: float = param(
@@ -365,8 +364,6 @@ class WorldModelNodeConfig(RobotNodeConfig):
     max_queued_steps: int = param(
         150, 'bound on the command steps waiting for prediction; further commands are '
         'refused with a warning')
-    velocity_units: str = shared('velocity_units')
-    max_episode_steps: int = shared('max_episode_steps')
     # initial observation
     initial_observation: str = param(
         '', 'where episodes start: a DROID-format annotation JSON (frame initial_frame), '
@@ -387,7 +384,6 @@ class WorldModelNodeConfig(RobotNodeConfig):
         '', 'language instruction of the first episode (the latest message on '
         'instruction_topic replaces it from the next reset on)')
     # outputs
-    image_encoding: str = shared('image_encoding')
     output_height: int = param(
         0, "published image height, px (0 = the model's view height; set both or neither)")
     output_width: int = param(
@@ -395,27 +391,9 @@ class WorldModelNodeConfig(RobotNodeConfig):
     realtime_pacing: bool = param(
         False, "publish a chunk's steps 1/15 s apart in wall-clock time (false = as a "
         'burst as soon as the chunk is predicted)')
-    sim_epoch_s: float = shared('sim_epoch_s')
-    idle_clock_period_s: float = shared('idle_clock_period_s')
-    record_folder: str = shared('record_folder')
-    recover_episodes: bool = shared('recover_episodes')
     # topics
-    topic_preset: str = shared('topic_preset')
-    joint_velocity_topic: str = shared('joint_velocity_topic')
-    gripper_topic: str = shared('gripper_topic')
-    action_topic: str = shared('action_topic')
-    action_chunk_topic: str = shared('action_chunk_topic')
     instruction_topic: str = param(
         '', 'input std_msgs/String (transient local): the language instruction')
-    exterior_1_image_topic: str = shared('exterior_1_image_topic')
-    exterior_2_image_topic: str = shared('exterior_2_image_topic')
-    wrist_image_topic: str = shared('wrist_image_topic')
-    exterior_1_camera_info_topic: str = shared('exterior_1_camera_info_topic')
-    exterior_2_camera_info_topic: str = shared('exterior_2_camera_info_topic')
-    wrist_camera_info_topic: str = shared('wrist_camera_info_topic')
-    joint_states_topic: str = shared('joint_states_topic')
-    cartesian_pose_topic: str = shared('cartesian_pose_topic')
-    clock_topic: str = shared('clock_topic')
 
     def _check(self) -> None:
         self.imagination()  # validates the model, sampler, adapter and seed fields

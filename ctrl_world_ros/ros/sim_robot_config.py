@@ -3,10 +3,11 @@
 :class:`SimRobotNodeConfig` is the single source of truth for the node's parameter names,
 defaults and descriptions, built like the world-model node's
 (:class:`ctrl_world_ros.ros.node_config.WorldModelNodeConfig`): the robot, command,
-output, recording and topic parameters both nodes have carry the same names, defaults and
-meaning, so one parameters file or one client fits either node. ``config/sim_robot_node.yaml``
-and the table of ``msg_docs/sim_robot_node.md`` are generated from it (a test keeps them
-equal). No rclpy here.
+output, recording and topic parameters both nodes have are declared once, in their base
+:class:`~ctrl_world_ros.ros.node_config.RobotNodeConfig`, so one parameters file or one
+client fits either node. ``config/sim_robot_node.yaml`` and the table of
+``msg_docs/sim_robot_node.md`` are generated from it (a test keeps them equal). No rclpy
+here.
 
 ``task`` and ``seed`` are the node's only dynamic parameters: they choose the episodes
 that ``~/reset`` starts from then on.
@@ -17,7 +18,7 @@ from types import MappingProxyType
 from typing import ClassVar, Mapping, Tuple
 
 from ctrl_world_ros.ros.node_config import (
-    fail, param, RobotNodeConfig, shared, SHARED_CHOICES)
+    fail, param, RobotNodeConfig, SHARED_CHOICES)
 from ctrl_world_ros.sim.env import DroidSimConfig
 from ctrl_world_ros.sim.tasks import TASK_NAMES
 
@@ -33,6 +34,7 @@ SIM_CHOICES: Mapping[str, Tuple[str, ...]] = MappingProxyType({
 class SimRobotNodeConfig(RobotNodeConfig):
     """Every setting of the simulator robot node; each field is one ROS parameter.
 
+    The parameters every robot node has (:class:`RobotNodeConfig`'s) come first.
     Validation happens on construction and raises ValueError quoting the bad value (an
     unknown task suggests the closest task name).
     """
@@ -62,9 +64,6 @@ class SimRobotNodeConfig(RobotNodeConfig):
     reset_joint_noise: float = param(
         0.0, 'uniform noise on the reset joint positions, +- rad (0 .. 0.3), drawn from the '
         'episode seed')
-    # robot
-    robot_model: str = shared('robot_model')
-    joint_prefix: str = shared('joint_prefix')
     # commands
     chunk_steps: int = param(
         15, 'control steps per simulated chunk (15 = 1 s at 15 Hz): commands are buffered '
@@ -75,37 +74,16 @@ class SimRobotNodeConfig(RobotNodeConfig):
     max_queued_steps: int = param(
         150, 'bound on the command steps waiting to be simulated; further commands are '
         'refused with a warning')
-    velocity_units: str = shared('velocity_units')
-    max_episode_steps: int = shared('max_episode_steps')
     # outputs
-    image_encoding: str = shared('image_encoding')
     output_height: int = param(192, 'rendered (published) image height, px, 8 .. 4096')
     output_width: int = param(320, 'rendered (published) image width, px, 8 .. 4096')
     realtime_pacing: bool = param(
         False, "publish a chunk's steps 1/15 s apart in wall-clock time (false = as a "
         'burst as soon as the chunk is simulated)')
-    sim_epoch_s: float = shared('sim_epoch_s')
-    idle_clock_period_s: float = shared('idle_clock_period_s')
-    record_folder: str = shared('record_folder')
-    recover_episodes: bool = shared('recover_episodes')
     # topics
-    topic_preset: str = shared('topic_preset')
-    joint_velocity_topic: str = shared('joint_velocity_topic')
-    gripper_topic: str = shared('gripper_topic')
-    action_topic: str = shared('action_topic')
-    action_chunk_topic: str = shared('action_chunk_topic')
     instruction_topic: str = param(
         '', "output std_msgs/String (transient local): the episode's instruction, "
         'published at every reset')
-    exterior_1_image_topic: str = shared('exterior_1_image_topic')
-    exterior_2_image_topic: str = shared('exterior_2_image_topic')
-    wrist_image_topic: str = shared('wrist_image_topic')
-    exterior_1_camera_info_topic: str = shared('exterior_1_camera_info_topic')
-    exterior_2_camera_info_topic: str = shared('exterior_2_camera_info_topic')
-    wrist_camera_info_topic: str = shared('wrist_camera_info_topic')
-    joint_states_topic: str = shared('joint_states_topic')
-    cartesian_pose_topic: str = shared('cartesian_pose_topic')
-    clock_topic: str = shared('clock_topic')
     success_topic: str = param(
         '~/success', 'output std_msgs/Bool (transient local): whether the task is '
         'fulfilled, every step')
