@@ -2,9 +2,10 @@
 
 :class:`RobotNodeConfig` is the base of every robot node's settings: it declares the
 parameters the robot nodes share (robot, commands, outputs, recording, topics), coerces the
-ROS parameter types, validates the shared settings and derives from the dataclass fields
-the parameter names, defaults, descriptions, the ROS parameters YAML file and the Markdown
-parameter table of the node's doc.
+ROS parameter types and validates the shared settings; as a
+:class:`~ctrl_world_ros.ros.parameter_table.ParameterTable` it derives from the dataclass
+fields the parameter names, defaults, descriptions, the ROS parameters YAML file and the
+Markdown parameter table of the node's doc.
 :class:`WorldModelNodeConfig` is the world-model node's: the single source of truth for its
 parameter names, defaults and descriptions: the node declares one ROS parameter per field
 (with the field's description), ``config/world_model_node.yaml`` lists every field, and
@@ -20,16 +21,12 @@ camera names for the three views; ``ctrl_world_ros.bag.topics.TOPIC_PRESETS``).
 Camera-info topics default to the ``camera_info`` sibling of their image topic.
 """
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields
 import math
 import os
 from pathlib import Path
-import textwrap
 from types import MappingProxyType
-import typing
 from typing import Any, ClassVar, Dict, Mapping, Optional, Tuple
-
-import yaml
 
 from ctrl_world_ros.bag.topics import (  # noqa: F401 (part of this module's interface)
     camera_info_sibling, resolve_topics, TOPIC_FIELDS, TOPIC_PRESETS, TopicNames)
@@ -37,7 +34,10 @@ from ctrl_world_ros.robot.camera import VIEWS  # noqa: F401 (as above)
 from ctrl_world_ros.rollout.settings import (  # noqa: F401 (as above)
     AUTO_PREFIX, check_choice, check_joint_prefix, fail, IMAGINATION_CHOICES,
     ImaginationSettings, resolve_joint_prefix, SetupError)
+from ctrl_world_ros.ros.parameter_table import coerce_parameters, param, ParameterTable
 
+
+_fail = fail
 
 MODEL_CONFIG_NAMES = ('default', 'latent_default', 'svd', 'tiny')
 """World-model configuration names accepted by ``model`` (ctrl_world_ros.model.config)."""
@@ -83,107 +83,6 @@ def resolve_record_folder(value: str,
     for variable in ROS_HOME_VARIABLES:
         value = value.replace(variable, str(ros_home(environ)))
     return Path(value).expanduser()
-
-
-def param(default: Any, description: str) -> Any:
-    """Return a dataclass field that is one ROS parameter: its default and description."""
-    return field(default=default, metadata={'description': description})
-
-
-class ParameterTable:
-    """A frozen dataclass of node settings as a ROS parameter table (a mixin of the configs).
-
-    Each field is one parameter, made with :func:`param` (its description is the parameter
-    description). This gives the table views every node uses: build from / convert to
-    parameter values, names, descriptions, defaults, choices, and the generated
-    ``config/<NODE_NAME>.yaml`` and ``msg_docs/<NODE_NAME>.md`` table.
-    """
-
-    NODE_NAME: ClassVar[str] = ''
-    """The node's default name (the YAML file's top-level key)."""
-    TITLE: ClassVar[str] = ''
-    """The node's name in prose, e.g. 'world-model node'."""
-    CHOICES: ClassVar[Mapping[str, Tuple[str, ...]]] = MappingProxyType({})
-    """Allowed values of the string parameters that take one of a fixed set."""
-    DYNAMIC: ClassVar[Tuple[str, ...]] = ()
-    """Parameters that may change while the node runs (all others are read-only)."""
-
-    @classmethod
-    def from_parameters(cls, values: Mapping[str, Any]) -> 'ParameterTable':
-        """Build from parameter values by name; unknown names raise ValueError."""
-        known = cls.parameter_names()
-        unknown = sorted(set(values) - set(known))
-        if unknown:
-            raise ValueError(f'unknown {cls.TITLE} parameters {unknown}; known: '
-                             f'{list(known)}')
-        return cls(**dict(values))
-
-    def to_parameters(self) -> Dict[str, Any]:
-        """Return the parameter values by name (tuples as lists, as ROS and YAML hold them)."""
-        return {item.name: list(value) if isinstance(value, tuple) else value
-                for item in fields(self) for value in (getattr(self, item.name),)}
-
-    def with_parameters(self, values: Mapping[str, Any]) -> 'ParameterTable':
-        """Return a copy with some parameters changed (validated again)."""
-        unknown = sorted(set(values) - set(self.parameter_names()))
-        if unknown:
-            raise ValueError(f'unknown {self.TITLE} parameters {unknown}')
-        return replace(self, **dict(values))
-
-    @classmethod
-    def parameter_names(cls) -> Tuple[str, ...]:
-        """Return every parameter name, in declaration order."""
-        return tuple(item.name for item in fields(cls))
-
-    @classmethod
-    def parameter_descriptions(cls) -> Dict[str, str]:
-        """Return parameter name -> description."""
-        return {item.name: item.metadata['description'] for item in fields(cls)}
-
-    @classmethod
-    def parameter_defaults(cls) -> Dict[str, Any]:
-        """Return parameter name -> default value (tuples as lists)."""
-        return cls().to_parameters()
-
-    @classmethod
-    def parameter_choices(cls, name: str) -> Optional[Tuple[str, ...]]:
-        """Return the allowed values of parameter ``name``, or None when it is free-form."""
-        return cls.CHOICES.get(name)
-
-    @classmethod
-    def parameters_yaml(cls) -> str:
-        """Return the ROS parameters file of the defaults, each with its description as a comment.
-
-        ``config/<NODE_NAME>.yaml`` is this text (the node's test keeps them equal).
-        """
-        source = cls.__module__.replace('.', '/') + '.py'
-        lines = [f'# Parameters of the {cls.TITLE} (defaults). Generated from',
-                 f'# {source} ({cls.__name__}); the test',
-                 f'# test/ros/test_{cls.NODE_NAME}.py keeps this file and the dataclass equal.',
-                 f'# Use: --ros-args --params-file config/{cls.NODE_NAME}.yaml',
-                 f'{cls.NODE_NAME}:', '  ros__parameters:']
-        descriptions = cls.parameter_descriptions()
-        for name, value in cls.parameter_defaults().items():
-            for line in textwrap.wrap(descriptions[name], width=84):
-                lines.append(f'    # {line}')
-            lines.append(f'    {name}: {_yaml_value(value)}')
-        return '\n'.join(lines) + '\n'
-
-    @classmethod
-    def parameters_markdown(cls) -> str:
-        """Return the Markdown table of every parameter: name, type, default, description.
-
-        ``msg_docs/<NODE_NAME>.md`` holds this table verbatim (the node's test checks it).
-        """
-        rows = ['| Parameter | Type | Default | Description |', '|---|---|---|---|']
-        defaults = cls.parameter_defaults()
-        for item in fields(cls):
-            kind = _TYPE_NAMES.get(item.type) or (
-                'string[]' if typing.get_args(item.type)[0] is str else 'double[]')
-            default = _yaml_value(defaults[item.name]).replace('|', '\\|')
-            description = item.metadata['description'].replace('|', '\\|')
-            rows.append(f'| `{item.name}` | {kind} | `{default}` | {description} |')
-        return '\n'.join(rows) + '\n'
 
 
 @dataclass(frozen=True)
@@ -462,68 +361,3 @@ def parameters_yaml() -> str:
 def parameters_markdown() -> str:
     """Return the parameter table of ``msg_docs/world_model_node.md``."""
     return WorldModelNodeConfig.parameters_markdown()
-
-
-_fail = fail
-
-
-def coerce_parameters(config: Any) -> None:
-    """Coerce a node config's fields to their ROS parameter types; check its ``CHOICES``.
-
-    A value outside its choices is refused naming the closest allowed one.
-    """
-    for item in fields(config):
-        object.__setattr__(config, item.name,
-                           _coerce(item.name, item.type, getattr(config, item.name)))
-    for name, allowed in config.CHOICES.items():
-        check_choice(name, getattr(config, name), allowed)
-
-
-def _coerce(name: str, kind: Any, value: Any) -> Any:
-    """Return ``value`` as the field's type; ROS gives ints for floats, [] for empty lists."""
-    if kind in (str, 'str'):
-        if isinstance(value, str):
-            return value
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return str(value)  # '-p model:=7' arrives as an integer
-        _fail(name, value, 'a string')
-    if kind in (bool, 'bool'):
-        if isinstance(value, bool):
-            return value
-        _fail(name, value, 'true or false')
-    if kind in (int, 'int'):
-        if isinstance(value, bool):
-            _fail(name, value, 'an integer')
-        if isinstance(value, float) and value.is_integer():
-            return int(value)
-        if isinstance(value, int):
-            return value
-        _fail(name, value, 'an integer')
-    if kind in (float, 'float'):
-        if isinstance(value, (int, float)) and not isinstance(value, bool) \
-                and math.isfinite(value):
-            return float(value)
-        _fail(name, value, 'a finite number')
-    element = typing.get_args(kind)[0]  # Tuple[str, ...] or Tuple[float, ...]
-    if value is None or (isinstance(value, (bytes, bytearray)) and not value):
-        return ()  # an empty list arrives as an empty byte array, or unset from a YAML file
-    if not isinstance(value, (list, tuple)):
-        _fail(name, value, f'a list of {element.__name__}')
-    items = []
-    for item in value:
-        if element is str and isinstance(item, str):
-            items.append(item)
-        elif element is float and isinstance(item, (int, float)) \
-                and not isinstance(item, bool):
-            items.append(float(item))
-        else:
-            _fail(name, value, f'a list of {element.__name__}')
-    return tuple(items)
-
-
-_TYPE_NAMES = MappingProxyType({str: 'string', int: 'integer', float: 'double', bool: 'bool'})
-
-
-def _yaml_value(value: Any) -> str:
-    text = yaml.safe_dump(value, default_flow_style=True, width=1000).strip()
-    return text[:-len('...')].strip() if text.endswith('...') else text

@@ -18,7 +18,8 @@ from rclpy.context import Context
 from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 
-from ctrl_world_ros.ros.node_config import ParameterTable, SetupError
+from ctrl_world_ros.ros.node_config import SetupError
+from ctrl_world_ros.ros.parameter_table import ParameterTable
 from ctrl_world_ros.ros.process_exit import exit_now
 
 SHUTDOWN_WAIT_S = 1.0

@@ -22,8 +22,9 @@ from typing import ClassVar, Dict, Mapping, Tuple, Union
 
 from ctrl_world_ros.policies.base import CameraCalibration
 from ctrl_world_ros.ros.node_config import (
-    check_joint_prefix, coerce_parameters, fail, param, ParameterTable, resolve_joint_prefix,
-    shared, SHARED_CHOICES, TOPIC_PRESETS, VIEWS)
+    check_joint_prefix, fail, resolve_joint_prefix, shared, SHARED_CHOICES, TOPIC_PRESETS,
+    VIEWS)
+from ctrl_world_ros.ros.parameter_table import coerce_parameters, param, ParameterTable
 
 MODES = ('chunk', 'stream')
 """``mode`` values: one JointTrajectory per chunk (sim time), or one action per 15 Hz tick."""

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import ClassVar, Mapping, Tuple
 
-from ctrl_world_ros.ros.node_config import (
-    fail, param, RobotNodeConfig, SHARED_CHOICES)
+from ctrl_world_ros.ros.node_config import fail, RobotNodeConfig, SHARED_CHOICES
+from ctrl_world_ros.ros.parameter_table import param
 from ctrl_world_ros.sim.env import DroidSimConfig
 from ctrl_world_ros.sim.tasks import TASK_NAMES
 
