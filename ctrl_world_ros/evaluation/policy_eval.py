@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 import sys
 import time
-from typing import Callable, Dict, List, Mapping, Optional, Tuple, TYPE_CHECKING, Union
+from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple, TYPE_CHECKING, Union
 
 import cv2
 import numpy as np
@@ -346,7 +346,42 @@ def _check_config_file(out: Path, config: PolicyEvalConfig) -> None:
                    show_values=True, merge=merge, sort_keys=False)
 
 
-class PolicyEvaluation:
+class WorldModelRun:
+    """Base of the resumable runs of judged episodes into a folder, imagined in a world model.
+
+    Args:
+        config: the run's settings.
+        out: the run's folder (created).
+        judge: the image judge (see :data:`Judge`; None for a run that has none).
+        log: where failures are reported.
+        check_settings: writes the run's settings into ``out``, or checks that a resumed run
+            was started with the same ones.
+
+    A subclass sets ``_imagination``, the settings of the world model that
+    :meth:`_world_model` loads at its first call.
+    """
+
+    def __init__(self, config, out: PathLike, judge: Optional[Judge],
+                 log: Callable[[str], None], check_settings: Callable[[Path, Any], None]
+                 ) -> None:
+        """Create the folder and write or check its settings."""
+        self._config = config
+        self._out = Path(out)
+        self._judge = judge
+        self._log = log
+        self._out.mkdir(parents=True, exist_ok=True)
+        check_settings(self._out, config)
+        self._loaded: Optional[LoadedModel] = None
+        self._engine: Optional[ImaginationEngine] = None
+
+    def _world_model(self) -> Tuple[ImaginationEngine, LoadedModel]:
+        """Return the imagination engine and its model, loaded at the first call."""
+        if self._engine is None:
+            self._engine, self._loaded = open_world_model(self._imagination, self._log)
+        return self._engine, self._loaded
+
+
+class PolicyEvaluation(WorldModelRun):
     """Runs the trials of a config into an output folder (resumable).
 
     Args:
@@ -365,27 +400,15 @@ class PolicyEvaluation:
         # importing this module needs no MuJoCo.
         from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
 
-        self._config = config
-        self._out = Path(out)
-        self._judge = judge
-        self._log = log
-        self._out.mkdir(parents=True, exist_ok=True)
-        _check_config_file(self._out, config)
+        super().__init__(config, out, judge, log, _check_config_file)
         self._env = DroidSimEnv(DroidSimConfig(image_height=config.image_height,
                                                image_width=config.image_width))
         self._imagination = config.imagination()
-        self._loaded: Optional[LoadedModel] = None
-        self._engine: Optional[ImaginationEngine] = None
 
     def pending(self) -> List[Trial]:
         """Return the trials without a result yet."""
         done = {record['key'] for record in read_results(self._out)}
         return [trial for trial in plan_trials(self._config) if trial.key not in done]
-
-    def _world_model(self) -> Tuple[ImaginationEngine, LoadedModel]:
-        if self._engine is None:
-            self._engine, self._loaded = open_world_model(self._imagination, self._log)
-        return self._engine, self._loaded
 
     def _paths(self, trial: Trial) -> Tuple[Optional[Path], Optional[Path]]:
         if not self._config.record:

@@ -46,9 +46,9 @@ from ctrl_world_ros.improvement.experiment_statistics import (
     fisher_test, success_rate, TEST_NAME)
 from ctrl_world_ros.improvement.finetune import finetune_policy, finetuned_fingerprint
 from ctrl_world_ros.improvement.loop import (
-    export_rollouts, ImproveConfig, ImprovementLoop, plan_rollouts, read_rollouts,
-    ROLLOUTS_FILE, RolloutSettings, write_summary)
+    ImproveConfig, ImprovementLoop, plan_rollouts, ROLLOUTS_FILE, RolloutSettings)
 from ctrl_world_ros.improvement.perturbations import ParaphraseConfig
+from ctrl_world_ros.improvement.results import export_rollouts, read_rollouts, write_summary
 from ctrl_world_ros.policies.bc import load_bc
 from ctrl_world_ros.robot.validation import check_int
 from ctrl_world_ros.training.bc import BCTrainConfig

@@ -1,7 +1,7 @@
 """Fine-tuning a BC policy on exported rollouts (a LeRobot dataset), resumably.
 
 :func:`lerobot_demonstrations` reads a LeRobot v2.0 / v2.1 dataset with DROID keys (the
-``openpi_droid`` convention that :func:`~ctrl_world_ros.improvement.loop.export_rollouts`
+``openpi_droid`` convention that :func:`~ctrl_world_ros.improvement.results.export_rollouts`
 writes, or ``droid_1.0.1``) into the in-memory episodes that
 :func:`~ctrl_world_ros.training.demonstrations.load_demonstrations` takes. :func:`finetune_policy`
 fine-tunes a saved :class:`~ctrl_world_ros.policies.bc.BCPolicy` on them (optionally

@@ -16,7 +16,7 @@ from ctrl_world_ros.evaluation.policy_eval import Judgement, read_results
 from ctrl_world_ros.improvement.experiment import ExperimentConfig, NO_KEPT, run_experiment
 from ctrl_world_ros.improvement.experiment_statistics import TEST_NAME
 from ctrl_world_ros.improvement.finetune import finetuned_fingerprint
-from ctrl_world_ros.improvement.loop import read_rollouts
+from ctrl_world_ros.improvement.results import read_rollouts
 from ctrl_world_ros.policies.bc import BCConfig, BCNetwork, load_bc, save_bc, WEIGHTS_FILE
 from ctrl_world_ros.training.bc import BCTrainConfig
 

@@ -11,10 +11,11 @@ from ctrl_world_ros.data.lerobot import read_lerobot
 from ctrl_world_ros.evaluation.policy_eval import Judgement
 from ctrl_world_ros.evaluation.records import read_records
 from ctrl_world_ros.improvement.loop import (
-    ERRORS_FILE, export_rollouts, ImproveConfig, ImprovementLoop, plan_rollouts,
-    read_rollouts, rejection_reason, rollout_episode, ROLLOUTS_FILE, summarize_rollouts,
-    write_summary)
+    ERRORS_FILE, ImproveConfig, ImprovementLoop, plan_rollouts, ROLLOUTS_FILE)
 from ctrl_world_ros.improvement.perturbations import ParaphraseConfig
+from ctrl_world_ros.improvement.results import (
+    export_rollouts, read_rollouts, rejection_reason, rollout_episode, summarize_rollouts,
+    write_summary)
 
 TARGET = [0.2, -0.5, 0.1, -2.3, 0.1, 2.0, 0.6]
 JOINTS = 'joints:' + ','.join(str(value) for value in TARGET) + '@15'
