@@ -468,8 +468,8 @@ def run(args: Optional[Sequence[str]] = None, policy: Optional[Policy] = None) -
                                       SingleThreadedExecutor)
     if node is None:
         return code
-    node.start()
     with serving(node, executor):
+        node.start()  # inside: a signal while it starts is a clean shutdown too
         if node.config.exit_when_done:
             spin_until_shutdown(executor, node.context, node.finished.done)
             if node.context.ok():  # the episode ended (not a signal)
