@@ -19,11 +19,12 @@ from typing import Dict, Tuple
 from ctrl_world_ros.data.droid_annotation import load_droid_episodes
 from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
 from ctrl_world_ros.robot.adapters.crossval import (blend_fitter, cross_validate,
-                                                    recipe_fitter, refit_fitters,
-                                                    RefitBudget)
+                                                    history_fitter, recipe_fitter,
+                                                    refit_fitters, RefitBudget)
 from ctrl_world_ros.robot.adapters.evaluation import evaluate_adapters
-from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, ImpedanceAdapter,
-                                                     ImpedanceConfig, ImpedanceFitConfig)
+from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, HISTORY_STEPS,
+                                                     ImpedanceAdapter, ImpedanceConfig,
+                                                     ImpedanceFitConfig)
 from ctrl_world_ros.robot.adapters.mlp import MLPConfig, MLPTrainConfig, train_mlp
 from ctrl_world_ros.robot.adapters.official import OfficialAdapter
 from ctrl_world_ros.robot.adapters.registry import (load_adapter, parse_spec,
@@ -66,6 +67,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                           help='with --cross-validate and blend:PATH: each fold chooses the '
                                'blend weight by an inner leave-one-episode-out on its own '
                                'training episodes (N (N - 1) / 2 more impedance refits)')
+    evaluate.add_argument('--history-steps', type=int, default=0, metavar='P',
+                          help='give every adapter up to P steps of what came before each '
+                               'chunk (commands and joints; adapters that cannot use it '
+                               'ignore it; default 0: none)')
+    evaluate.add_argument('--history-select', default=None, metavar='NAME',
+                          help='with --cross-validate: also score, as NAME, the impedance '
+                               'refit of each fold with the history settings chosen on the '
+                               'training episodes of the fold (needs --history-steps >= '
+                               f'{HISTORY_STEPS})')
     evaluate.add_argument('--out', default=None, metavar='DIR',
                           help='with --cross-validate: also write fold_KK.json per fold and '
                                'summary.json to DIR')
@@ -152,9 +162,12 @@ def run_eval(args: argparse.Namespace) -> int:
             raise ValueError('--refit needs --cross-validate')
         if args.nested:
             raise ValueError('--nested needs --cross-validate')
+        if args.history_select is not None:
+            raise ValueError('--history-select needs --cross-validate')
         adapters = _named_adapters(specs)
         episodes = load_droid_episodes(args.episodes)
-        print(json.dumps(evaluate_adapters(episodes, adapters)))
+        print(json.dumps(evaluate_adapters(episodes, adapters,
+                                           history_steps=args.history_steps)))
         return 0
     return _run_cross_validation(args, specs)
 
@@ -192,8 +205,17 @@ def _run_cross_validation(args: argparse.Namespace, specs) -> int:
         fitters[name] = recipe_fitter(recipe, budget)
     if args.nested and not blends:
         raise ValueError('--nested chooses the weight of a blend: add --adapter blend:PATH')
+    if args.history_select is not None:
+        name = args.history_select
+        if name in fitters or name in fixed:
+            raise ValueError(f'--history-select name {name!r} is already an adapter of this run')
+        if args.history_steps < HISTORY_STEPS:
+            raise ValueError(f'--history-select needs --history-steps >= {HISTORY_STEPS}, got '
+                             f'{args.history_steps}')
+        fitters[name] = history_fitter(refit_fitters(['impedance'], budget)['impedance'])
     report = cross_validate(episodes, fixed, fitters, on_fold=write_fold,
-                            nested=list(blends) if args.nested else ())
+                            nested=list(blends) if args.nested else (),
+                            history_steps=args.history_steps)
     if out is not None:
         (out / 'summary.json').write_text(json.dumps(report, indent=1) + '\n',
                                           encoding='utf-8')

@@ -206,3 +206,29 @@ def test_unknown_adapter_fails_with_a_suggestion(tmp_path):
     assert result.returncode != 0
     assert "did you mean 'official'" in result.stderr
     assert 'Traceback' not in result.stderr
+
+
+def test_cross_validation_chooses_history_settings(tmp_path):
+    episodes = [str(_write_annotation(tmp_path / f'{k}.json', k)) for k in range(3)]
+    result = ctrl_world('adapter', 'eval', '--cross-validate', '--episodes', *episodes,
+                        '--adapter', 'naive', '--adapter', 'impedance', '--history-steps',
+                        '10', '--history-select', 'observer', '--max-iterations', '2')
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert set(report['mean']) == {'naive', 'impedance', 'observer'}
+    for fold in report['folds']:
+        scores = fold['adapters']
+        assert scores['observer']['refit'] and set(scores['observer']['history']) == {
+            'steps', 'gain', 'disturbance', 'ridge'}
+        assert scores['impedance']['history']['steps'] == 0  # the refit without history
+    for args, message in ((['--history-select', 'naive', '--history-steps', '10'],
+                           'already an adapter'),
+                          (['--history-select', 'h', '--history-steps', '2'],
+                           'needs --history-steps >= 10')):
+        result = ctrl_world('adapter', 'eval', '--cross-validate', '--episodes', *episodes,
+                            '--adapter', 'naive', *args, '--max-iterations', '2')
+        assert result.returncode != 0 and message in result.stderr, (args, result.stderr)
+        assert 'Traceback' not in result.stderr
+    result = ctrl_world('adapter', 'eval', '--episodes', *episodes, '--adapter', 'naive',
+                        '--history-select', 'h')
+    assert result.returncode != 0 and '--history-select needs --cross-validate' in result.stderr

@@ -3,11 +3,15 @@
 An adapter predicts how the real DROID arm moves under a sequence of DROID-normalised
 joint-velocity commands: from the measured joints ``q0`` and velocities ``v[0..N-1]``
 it returns the measured joints one control step after each command (steps 1..N).
+A caller that knows what came before the chunk (the commands it sent and the joints
+measured or reported then) may pass it as an :class:`AdapterHistory`; adapters that
+cannot use it ignore it (their prediction is the same with or without it).
 """
 
 import abc
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol, Tuple
+from typing import Optional, Protocol, Tuple
 
 import numpy as np
 
@@ -58,6 +62,91 @@ def check_inputs(q0: np.ndarray, velocities: np.ndarray) -> Tuple[np.ndarray, np
     return q0, velocities, batched
 
 
+HISTORY_TOLERANCE_RAD = 1e-6
+"""Largest difference, rad, between a history's last position and the chunk's q0."""
+
+
+@dataclass(frozen=True)
+class AdapterHistory:
+    """What came before a chunk: the last P commands and the P + 1 joint positions.
+
+    Attributes:
+        velocities: DROID-normalised joint velocities [P, 7] or [B, P, 7] of the P
+            control steps before the chunk, oldest first (the most recent last).
+        positions: joint positions [P + 1, 7] or [B, P + 1, 7], rad, measured (or
+            reported) at the start of each of those steps and at the chunk start:
+            ``positions[i + 1]`` is the position one step after ``velocities[i]``, and
+            the last row is the chunk's ``q0``.
+
+    """
+
+    velocities: np.ndarray
+    positions: np.ndarray
+
+    def __post_init__(self) -> None:
+        """Validate the shapes (P >= 1) and values; store float64 copies."""
+        velocities = np.array(self.velocities, dtype=np.float64)
+        positions = np.array(self.positions, dtype=np.float64)
+        if velocities.ndim not in (2, 3) or velocities.shape[-1] != ARM_DOF or \
+                velocities.shape[-2] < 1:
+            raise ValueError(f'history velocities must have shape [P, {ARM_DOF}] or '
+                             f'[B, P, {ARM_DOF}] with P >= 1, got '
+                             f'{list(velocities.shape)}')
+        expected = velocities.shape[:-2] + (velocities.shape[-2] + 1, ARM_DOF)
+        if positions.shape != expected:
+            raise ValueError(f'history positions must have shape {list(expected)} (one more '
+                             f'step than the velocities {list(velocities.shape)}), got '
+                             f'{list(positions.shape)}')
+        for name, array in (('velocities', velocities), ('positions', positions)):
+            if not np.all(np.isfinite(array)):
+                raise ValueError(f'history {name} hold NaN or Inf')
+        object.__setattr__(self, 'velocities', velocities)
+        object.__setattr__(self, 'positions', positions)
+
+    @property
+    def steps(self) -> int:
+        """Return the number of previous steps P."""
+        return int(self.velocities.shape[-2])
+
+    def last(self, steps: int) -> 'AdapterHistory':
+        """Return the history of the last ``min(steps, P)`` steps (``steps`` >= 1)."""
+        if not isinstance(steps, int) or steps < 1:
+            raise ValueError(f'steps must be an int >= 1, got {steps!r}')
+        keep = min(steps, self.steps)
+        return AdapterHistory(self.velocities[..., -keep:, :],
+                              self.positions[..., -keep - 1:, :])
+
+
+def check_history(q0: np.ndarray, history: Optional[AdapterHistory],
+                  batched: bool) -> Optional[AdapterHistory]:
+    """Validate a history against validated q0 [B, 7]; return it batched ([B, P, 7]).
+
+    Raises:
+        ValueError: not an :class:`AdapterHistory`, a batch layout or size that
+            differs from q0's, or a last position farther than
+            :data:`HISTORY_TOLERANCE_RAD` from q0.
+
+    """
+    if history is None:
+        return None
+    if not isinstance(history, AdapterHistory):
+        raise ValueError(f'history must be an AdapterHistory or None, got '
+                         f'{type(history).__name__}')
+    if (history.velocities.ndim == 3) != batched:
+        raise ValueError(f'history velocities of shape {list(history.velocities.shape)} '
+                         f'do not match q0 of shape {list(q0.shape if batched else q0[0].shape)}')
+    if not batched:
+        history = AdapterHistory(history.velocities[None], history.positions[None])
+    if history.velocities.shape[0] != q0.shape[0]:
+        raise ValueError(f'batch sizes differ: q0 {list(q0.shape)}, history velocities '
+                         f'{list(history.velocities.shape)}')
+    gap = float(np.max(np.abs(history.positions[:, -1] - q0)))
+    if gap > HISTORY_TOLERANCE_RAD:
+        raise ValueError(f'the last position of the history is {gap:.3g} rad from q0 (it '
+                         'must be the chunk start)')
+    return history
+
+
 class RecordedEpisode(Protocol):
     """A recorded 15 Hz episode (T control steps), as the adapters are fitted and scored on.
 
@@ -88,28 +177,43 @@ class JointVelocityAdapter(abc.ABC):
 
     name: str = 'adapter'
 
-    def predict(self, q0: np.ndarray, velocities: np.ndarray) -> np.ndarray:
+    def predict(self, q0: np.ndarray, velocities: np.ndarray,
+                history: Optional[AdapterHistory] = None) -> np.ndarray:
         """Joint positions [N, 7] or [B, N, 7], rad, after each command.
 
         Args:
             q0: measured joint positions [7] or [B, 7], rad, when velocity 0 is sent.
             velocities: DROID-normalised joint velocities [N, 7] or [B, N, 7].
+            history: optional, what came before the chunk (:class:`AdapterHistory`,
+                unbatched with q0 [7], batched [B, ...] with q0 [B, 7]); adapters that
+                do not use it ignore it.
 
         Returns:
             float64 positions; row i is the measured position one control step after
             velocity i was applied (steps 1..N).
 
         Raises:
-            ValueError: inputs of the wrong shape or holding NaN or Inf.
+            ValueError: inputs of the wrong shape or holding NaN or Inf, or a history
+                that does not end at q0.
 
         """
         q0, velocities, batched = check_inputs(q0, velocities)
-        positions = np.asarray(self._predict(q0, velocities), dtype=np.float64)
+        history = check_history(q0, history, batched)
+        if history is None:
+            positions = self._predict(q0, velocities)
+        else:
+            positions = self._predict_with_history(q0, velocities, history)
+        positions = np.asarray(positions, dtype=np.float64)
         return positions if batched else positions[0]
 
     @abc.abstractmethod
     def _predict(self, q0: np.ndarray, velocities: np.ndarray) -> np.ndarray:
         """Positions [B, N, 7] from validated q0 [B, 7] and velocities [B, N, 7]."""
+
+    def _predict_with_history(self, q0: np.ndarray, velocities: np.ndarray,
+                              history: AdapterHistory) -> np.ndarray:
+        """Positions [B, N, 7] given a validated batched history; ignores it by default."""
+        return self._predict(q0, velocities)
 
     def __repr__(self) -> str:
         """Return the adapter kind."""

@@ -6,12 +6,12 @@ every start s with s + N <= T - 1.
 """
 
 from dataclasses import dataclass
-from typing import Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from ctrl_world_ros.robot.actions import ARM_DOF
-from ctrl_world_ros.robot.adapters.base import CHUNK_STEPS, RecordedEpisode
+from ctrl_world_ros.robot.adapters.base import AdapterHistory, CHUNK_STEPS, RecordedEpisode
 
 EVAL_STRIDE = 5
 """Start-step stride of the evaluation chunks (every 5th step, as Ctrl-World)."""
@@ -137,3 +137,42 @@ def holdout_split(episodes: Sequence[RecordedEpisode], fraction: float,
     tail = extract_chunks(episodes, EVAL_STRIDE, horizon,
                           [(c, e.num_steps) for c, e in zip(cuts, episodes)])
     return head, tail
+
+
+def chunk_histories(episodes: Sequence[RecordedEpisode], chunks: ChunkSet, steps: int
+                    ) -> List[Tuple[np.ndarray, Optional[AdapterHistory]]]:
+    """Return what came before each chunk, grouped by how many steps of it there are.
+
+    A chunk starting at step s of its episode (``chunks.episode`` indexes
+    ``episodes``) gets the last ``P = min(s, steps)`` steps: commands ``v[s-P:s]``
+    and joints ``q[s-P:s+1]`` (the last is its q0).
+
+    Returns:
+        (chunk indices [m], history batched [m, P, 7] / [m, P + 1, 7], or None for
+        the chunks with P = 0) per distinct P, every chunk in exactly one group.
+
+    Raises:
+        ValueError: ``steps`` < 0, or chunks that do not match the episodes.
+
+    """
+    if not isinstance(steps, int) or steps < 0:
+        raise ValueError(f'history steps must be an int >= 0, got {steps!r}')
+    available = np.minimum(chunks.start, steps)
+    groups: List[Tuple[np.ndarray, Optional[AdapterHistory]]] = []
+    for count in np.unique(available):
+        indices = np.flatnonzero(available == count)
+        if count == 0:
+            groups.append((indices, None))
+            continue
+        velocities, positions = [], []
+        for index in indices:
+            episode = episodes[int(chunks.episode[index])]
+            start = int(chunks.start[index])
+            q = episode.joint_position
+            if not np.array_equal(q[start], chunks.q0[index]):
+                raise ValueError(f'chunk {index} does not start at step {start} of episode '
+                                 f'{int(chunks.episode[index])}')
+            velocities.append(episode.joint_velocity[start - count:start])
+            positions.append(q[start - count:start + 1])
+        groups.append((indices, AdapterHistory(np.array(velocities), np.array(positions))))
+    return groups

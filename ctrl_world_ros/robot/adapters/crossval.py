@@ -11,6 +11,10 @@ pooled error over all held-out chunks. Adapters that model the gripper
 ``command`` (the commanded position taken as the measured one). A ``blend``
 (:class:`BlendAdapter`) is also scored at every weight of :data:`WEIGHT_GRID`, and the
 summary gives the nested weight selection (each fold's weight chosen on the others).
+With ``history_steps`` > 0 every adapter is also given up to that many steps of what
+came before each chunk in its episode (the same chunks; adapters that do not use a
+history score as without it); :func:`history_fitter` refits an impedance adapter and
+chooses its history settings on the fold's training episodes.
 """
 
 from dataclasses import asdict, dataclass, fields, replace
@@ -25,8 +29,9 @@ from ctrl_world_ros.robot.adapters.blend import (BlendAdapter, BlendConfig,
 from ctrl_world_ros.robot.adapters.chunks import extract_chunks
 from ctrl_world_ros.robot.adapters.evaluation import score_adapter
 from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, gripper_chunks,
+                                                     HISTORY_CANDIDATES, HistoryConfig,
                                                      ImpedanceAdapter, ImpedanceConfig,
-                                                     ImpedanceFitConfig)
+                                                     ImpedanceFitConfig, select_history)
 from ctrl_world_ros.robot.adapters.mlp import MLPConfig, MLPTrainConfig, train_mlp
 from ctrl_world_ros.robot.adapters.registry import load_adapter, shipped_adapter_names
 from ctrl_world_ros.robot.adapters.tracking import (fit_tracking_structure, TrackingConfig,
@@ -46,7 +51,7 @@ def cross_validate(episodes: Sequence[RecordedEpisode],
                    fitters: Mapping[str, Fitter],
                    on_fold: Optional[FoldCallback] = None,
                    fk: Optional[ForwardKinematics] = None,
-                   nested: Sequence[str] = ()) -> Dict[str, object]:
+                   nested: Sequence[str] = (), history_steps: int = 0) -> Dict[str, object]:
     """Run leave-one-episode-out cross-validation (module doc).
 
     Args:
@@ -60,16 +65,20 @@ def cross_validate(episodes: Sequence[RecordedEpisode],
             refits on the episodes but the held-out and the inner one, N (N - 1) / 2
             refits in all, each shared by the two folds that need it); the fold's
             score at that weight is ``nested`` in its scores.
+        history_steps: give every adapter up to this many steps of what came before
+            each held-out chunk (0: none, the adapters see q0 and the commands only).
 
     Returns:
         ``{'folds': [fold report, ...], 'mean': {name: {'joint_mae_rad',
         'ee_position_mae_m'}}, 'pooled': {...}, 'gripper_mean': {name: MAE},
         'best': name, 'episodes': N, 'chunks': M}``; a fold report is ``{'fold',
         'held_out': {'episode_id', 'path'}, 'train_episodes', 'chunks', 'adapters':
-        {name: {'joint_mae_rad', 'ee_position_mae_m', 'refit'}}, 'gripper_mae':
+        {name: {'joint_mae_rad', 'ee_position_mae_m', 'refit'[, 'history']}},
+        'gripper_mae':
         {'command': MAE, name: MAE, ...}}``; a blend's scores add ``weight_errors``
         (the joint MAE at each weight of :data:`WEIGHT_GRID`) and the summary
-        ``blend_weights`` (:func:`summarise`). JSON-ready.
+        ``blend_weights`` (:func:`summarise`); an adapter with history settings
+        (``history_config``) adds them as ``history``. JSON-ready.
 
     Raises:
         ValueError: fewer than two episodes (three with ``nested``), no adapter, a
@@ -123,7 +132,10 @@ def cross_validate(episodes: Sequence[RecordedEpisode],
         cache: Dict[str, object] = {}
         adapters += [(name, fit(train, cache), True) for name, fit in fitters.items()]
         for name, adapter, refit in adapters:
-            scores[name] = {**asdict(score_adapter(adapter, chunks, fk)), 'refit': refit}
+            scores[name] = {**asdict(score_adapter(adapter, chunks, fk, [held], history_steps)),
+                            'refit': refit}
+            if isinstance(getattr(adapter, 'history_config', None), HistoryConfig):
+                scores[name]['history'] = asdict(adapter.history_config)
             if isinstance(adapter, BlendAdapter):
                 scores[name]['weight_errors'] = list(adapter.weight_errors(chunks))
             if name in nested:
@@ -281,6 +293,25 @@ def blend_fitter(official: JointVelocityAdapter, fitted: Fitter,
         return BlendAdapter(fitted(train, cache), official, config)
 
     return blend
+
+
+def history_fitter(fitted: Fitter,
+                   candidates: Sequence[HistoryConfig] = HISTORY_CANDIDATES) -> Fitter:
+    """Return a fitter that chooses the history settings of each fold's ``fitted`` refit.
+
+    ``fitted`` is typically ``refit_fitters(['impedance'])['impedance']`` (its fold fit
+    shared through the fold cache); the settings are chosen by
+    :func:`~ctrl_world_ros.robot.adapters.impedance.select_history` on the fold's
+    training episodes only.
+    """
+    def history(train: Sequence[RecordedEpisode], cache: MutableMapping[str, object]):
+        adapter = fitted(train, cache)
+        if not isinstance(adapter, ImpedanceAdapter):
+            raise ValueError(f'history settings need an impedance adapter, got '
+                             f'{type(adapter).__name__}')
+        return select_history(adapter, train, candidates)
+
+    return history
 
 
 def refit_fitters(names: Sequence[str], budget: RefitBudget = RefitBudget()

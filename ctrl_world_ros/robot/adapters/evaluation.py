@@ -4,7 +4,9 @@ Chunks are 15 steps long and start at every 5th step s with s + 15 <= T - 1
 (``q0 = q[s]``, ``v[s:s+15]``, targets ``q[s+1:s+16]``). ``joint_mae_rad`` is the mean
 absolute joint error over all chunks, steps and joints; ``ee_position_mae_m`` the
 mean Euclidean error of the flange position (forward kinematics of predicted and
-measured joints).
+measured joints). With ``history_steps`` > 0 every adapter is also given what came
+before each chunk (up to that many steps, :func:`chunk_histories`); adapters that do
+not use a history score the same either way.
 """
 
 from dataclasses import asdict, dataclass
@@ -14,7 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter, RecordedEpisode
-from ctrl_world_ros.robot.adapters.chunks import ChunkSet, extract_chunks
+from ctrl_world_ros.robot.adapters.chunks import chunk_histories, ChunkSet, extract_chunks
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
 
 
@@ -46,8 +48,36 @@ class FkConsistency:
     max_rotation_error_rad: float
 
 
-def joint_mae(adapter: JointVelocityAdapter, chunks: ChunkSet) -> float:
+def predict_chunks(adapter: JointVelocityAdapter, chunks: ChunkSet,
+                   episodes: Optional[Sequence[RecordedEpisode]] = None,
+                   history_steps: int = 0) -> np.ndarray:
+    """Return ``adapter``'s positions [M, N, 7], rad, for ``chunks``.
+
+    With ``history_steps`` > 0 each chunk's prediction is also given up to that many
+    steps of what came before it in its episode (``episodes``, the list the chunks
+    were cut from; :func:`chunk_histories`).
+
+    Raises:
+        ValueError: ``history_steps`` > 0 without ``episodes``.
+
+    """
+    if history_steps == 0:
+        return adapter.predict(chunks.q0, chunks.velocities)
+    if episodes is None:
+        raise ValueError('a history needs the episodes the chunks were cut from')
+    predicted = np.empty(chunks.targets.shape)
+    for indices, history in chunk_histories(episodes, chunks, history_steps):
+        predicted[indices] = adapter.predict(chunks.q0[indices], chunks.velocities[indices],
+                                             history)
+    return predicted
+
+
+def joint_mae(adapter: JointVelocityAdapter, chunks: ChunkSet,
+              episodes: Optional[Sequence[RecordedEpisode]] = None,
+              history_steps: int = 0) -> float:
     """Mean absolute joint error, rad, of ``adapter`` over ``chunks``.
+
+    ``episodes`` and ``history_steps``: as :func:`predict_chunks`.
 
     Raises:
         ValueError: ``chunks`` is empty.
@@ -55,13 +85,17 @@ def joint_mae(adapter: JointVelocityAdapter, chunks: ChunkSet) -> float:
     """
     if len(chunks) == 0:
         raise ValueError('no chunk to evaluate on')
-    predicted = adapter.predict(chunks.q0, chunks.velocities)
+    predicted = predict_chunks(adapter, chunks, episodes, history_steps)
     return float(np.mean(np.abs(predicted - chunks.targets)))
 
 
 def score_adapter(adapter: JointVelocityAdapter, chunks: ChunkSet,
-                  fk: Optional[ForwardKinematics] = None) -> AdapterScore:
+                  fk: Optional[ForwardKinematics] = None,
+                  episodes: Optional[Sequence[RecordedEpisode]] = None,
+                  history_steps: int = 0) -> AdapterScore:
     """Joint and flange-position errors of ``adapter`` over ``chunks``.
+
+    ``episodes`` and ``history_steps``: as :func:`predict_chunks`.
 
     Raises:
         ValueError: ``chunks`` is empty.
@@ -70,7 +104,7 @@ def score_adapter(adapter: JointVelocityAdapter, chunks: ChunkSet,
     if len(chunks) == 0:
         raise ValueError('no chunk to evaluate on')
     fk = fk or ForwardKinematics()
-    predicted = adapter.predict(chunks.q0, chunks.velocities)
+    predicted = predict_chunks(adapter, chunks, episodes, history_steps)
     joint = float(np.mean(np.abs(predicted - chunks.targets)))
     ee_predicted = fk.flange_pose_numpy(predicted)[..., :3]
     ee_measured = fk.flange_pose_numpy(chunks.targets)[..., :3]
@@ -100,8 +134,11 @@ def fk_consistency(episodes: Sequence[RecordedEpisode],
 
 def evaluate_adapters(episodes: Sequence[RecordedEpisode],
                       adapters: Mapping[str, JointVelocityAdapter],
-                      fk: Optional[ForwardKinematics] = None) -> Dict[str, object]:
+                      fk: Optional[ForwardKinematics] = None,
+                      history_steps: int = 0) -> Dict[str, object]:
     """Build the report of ``ctrl-world adapter eval``: FK check and adapter scores.
+
+    ``history_steps``: as :func:`predict_chunks` (0: no history).
 
     Returns:
         ``{'fk': {...}, 'adapters': {name: {'joint_mae_rad', 'ee_position_mae_m'}},
@@ -119,7 +156,7 @@ def evaluate_adapters(episodes: Sequence[RecordedEpisode],
         raise ValueError('the episodes are too short for a 15-step chunk')
     return {
         'fk': asdict(fk_consistency(episodes, fk)),
-        'adapters': {name: asdict(score_adapter(adapter, chunks, fk))
+        'adapters': {name: asdict(score_adapter(adapter, chunks, fk, episodes, history_steps))
                      for name, adapter in adapters.items()},
         'episodes': len(episodes),
         'chunks': len(chunks),

@@ -30,9 +30,22 @@ J and the payload torque are refreshed at the predicted position every
 
 Each control step is split at the command's arrival into two segments integrated by
 semi-implicit Euler with ``substeps`` substeps each. The arm's velocity at a chunk's
-start is unknown to an adapter (it sees q0 only): the model first runs
+start is unknown to an adapter that sees q0 only: the model first runs
 ``warmup_steps`` steps of the chunk's first command from rest (DROID commands change
-slowly, so the arm is usually already moving at about that command's pace).
+slowly, so the arm is usually already moving at about that command's pace). Given
+what came before the chunk (an :class:`~ctrl_world_ros.robot.adapters.base.AdapterHistory`)
+and a :class:`HistoryConfig` with ``steps`` P > 0, the model instead follows the last
+P real commands from the position P steps back (warmed up from rest with the oldest
+of them) as a state observer: after each simulated step it moves the position to the
+measured one (the target offset kept) and corrects the velocity by ``gain`` times the
+position error per control period, and it starts the chunk from q0 with the velocity
+and target offset it ends with. With ``disturbance``, it also estimates a constant
+external joint torque from how the measured positions of those P steps depart from
+an open-loop simulation of them (ridge least squares on the torque's linearised
+effect) and applies it through the observer and the chunk (a disturbance observer:
+contact forces, a held object's weight). Where the history's positions are the
+model's own predictions, the estimate and the observer's corrections are about 0
+(exactly 0 when the history simulation reproduces them).
 
 The gripper (:class:`GripperModel`) follows its position command after a delay of
 whole steps, closing a fraction of the remaining gap per step at most a rate limit.
@@ -57,7 +70,7 @@ import torch
 from ctrl_world_ros.robot.actions import (ARM_DOF, CONTROL_HZ, MAX_JOINT_DELTA_RAD,
                                           normalize_joint_velocity)
 from ctrl_world_ros.robot.adapters.base import (
-    CHUNK_STEPS, JointVelocityAdapter, RecordedEpisode)
+    AdapterHistory, CHUNK_STEPS, JointVelocityAdapter, RecordedEpisode)
 from ctrl_world_ros.robot.adapters.chunks import ChunkSet, extract_chunks
 from ctrl_world_ros.robot.adapters.tracking import flange_frame, FlangeFrame
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
@@ -114,6 +127,9 @@ GRIPPER_GAINS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.7, 1.0)
 
 GRIPPER_RATES = (0.03, 0.05, 0.07, 0.1, 0.15, 1.0)
 """Largest gripper position changes per step tried by :meth:`GripperModel.fit`."""
+
+DISTURBANCE_PROBE = 1e-3
+"""Torque step of the finite differences of the disturbance estimate (model units)."""
 
 PathLike = Union[str, Path]
 
@@ -353,9 +369,14 @@ class ImpedanceModel(torch.nn.Module):
         """
         return torch.exp(self.log_m - self.log_m.mean())
 
-    def _controller(self, frame: FlangeFrame, q: torch.Tensor
+    def _controller(self, frame: FlangeFrame, q: torch.Tensor,
+                    disturbance: Optional[torch.Tensor] = None
                     ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Stiffness K, damping D [M, 7, 7] and payload torque [M, 7] at M frames at q."""
+        """Stiffness K, damping D [M, 7, 7] and payload torque [M, 7] at M frames at q.
+
+        ``disturbance`` [M, 7] (or None) is an external joint torque added to the payload
+        torque, in the model's units (stiffness per unit inertia x rad, rad/s^2).
+        """
         count = frame.jacobian.shape[0]
         stiffness = torch.diag(self.log_kq.exp()).expand(count, ARM_DOF, ARM_DOF)
         damping = torch.diag(self.log_dq.exp()).expand(count, ARM_DOF, ARM_DOF)
@@ -374,15 +395,19 @@ class ImpedanceModel(torch.nn.Module):
         if self.config.pose_bias:
             offset = q.to(torch.float64) - torch.tensor(READY_POSE, dtype=torch.float64)
             torque = torque + offset @ self.bias_gain.reshape(ARM_DOF, ARM_DOF).T
+        if disturbance is not None:
+            torque = torque + disturbance
         return stiffness, damping, torque
 
-    def segments(self, frame: FlangeFrame, q: torch.Tensor) -> Tuple[Segment, Segment]:
+    def segments(self, frame: FlangeFrame, q: torch.Tensor,
+                 disturbance: Optional[torch.Tensor] = None) -> Tuple[Segment, Segment]:
         """Update matrices of the two segments of a control step, at M frames at q [M, 7].
 
         Semi-implicit Euler with step h: ``w+ = (M + h D)^-1 (M w + h (K e + tau))``,
-        then friction and the acceleration limit; ``q+ = q + h w+``.
+        then friction and the acceleration limit; ``q+ = q + h w+``. ``disturbance``
+        [M, 7] or None: an external torque added to tau (:meth:`_controller`).
         """
-        stiffness, damping, torque = self._controller(frame, q)
+        stiffness, damping, torque = self._controller(frame, q, disturbance)
         inertia = self.inertia()
         friction = self.log_fc.exp() / inertia
         accel = self.log_amax.exp() if self.config.acceleration_limit else None
@@ -432,14 +457,16 @@ class ImpedanceModel(torch.nn.Module):
         return q0, w, q0 + (target - q)
 
     def forward(self, q0: torch.Tensor, commands: torch.Tensor, frame: FlangeFrame,
-                state: Optional[Tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = None
+                state: Optional[Tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = None,
+                disturbance: Optional[torch.Tensor] = None
                 ) -> Tuple[torch.Tensor, Tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
         """Simulate normalised commands [M, N, 7] from q0 [M, 7] with frames at q0.
 
         Returns positions [M, N, 7] after each command and the state (q, w, target)
-        to continue from; ``state`` None starts with the warm-up (module doc).
+        to continue from; ``state`` None starts with the warm-up (module doc);
+        ``disturbance`` [M, 7] or None: a constant external joint torque.
         """
-        segments = self.segments(frame, q0)
+        segments = self.segments(frame, q0, disturbance)
         if state is None:
             state = self.initial_state(q0, commands[:, 0], segments)
         refresh = self.config.frame_refresh if self.config.hybrid else 0
@@ -450,7 +477,7 @@ class ImpedanceModel(torch.nn.Module):
                     self._fk = ForwardKinematics()
                 with torch.no_grad():  # the frame follows the prediction, not the gradient
                     moved = flange_frame(self._fk, state[0].detach())
-                segments = self.segments(moved, state[0].detach())
+                segments = self.segments(moved, state[0].detach(), disturbance)
             state = self.control_step(state, commands[:, t], segments)
             out.append(state[0])
         return torch.stack(out, dim=1), state
@@ -496,24 +523,89 @@ class ImpedanceModel(torch.nn.Module):
         return out
 
 
+@dataclass(frozen=True)
+class HistoryConfig:
+    """How :class:`ImpedanceAdapter` uses what came before a chunk (module doc).
+
+    These settings act at prediction only (the fit does not see them).
+
+    Attributes:
+        steps: previous control steps P used (the last P of the history; fewer when
+            the history is shorter); 0 ignores the history (the warm-up from rest).
+        gain: the observer's velocity correction, per rad of one-step position error
+            and control period (0: positions reset to the measured ones only), >= 0.
+        disturbance: also estimate a constant external joint torque from those steps
+            and apply it through the chunk.
+        ridge: ridge weight of the disturbance estimate: it minimises the mean over
+            the P steps of the squared joint-position residual norm (rad^2) plus
+            ``ridge`` times the squared torque norm (model units, rad/s^2), > 0.
+
+    """
+
+    steps: int = 0
+    gain: float = 0.0
+    disturbance: bool = False
+    ridge: float = 1e-4
+
+    def __post_init__(self) -> None:
+        """Validate the step count, the gain and the ridge weight."""
+        if not isinstance(self.steps, int) or isinstance(self.steps, bool) or self.steps < 0:
+            raise ValueError(f'history steps must be an int >= 0, got {self.steps!r}')
+        if not (isinstance(self.gain, (int, float)) and not isinstance(self.gain, bool)
+                and math.isfinite(self.gain) and self.gain >= 0):
+            raise ValueError(f'gain must be a finite number >= 0, got {self.gain!r}')
+        if not isinstance(self.disturbance, bool):
+            raise ValueError(f'disturbance must be a bool, got {self.disturbance!r}')
+        if not (isinstance(self.ridge, (int, float)) and math.isfinite(self.ridge)
+                and self.ridge > 0):
+            raise ValueError(f'ridge must be a finite number > 0, got {self.ridge!r}')
+        if self.disturbance and self.steps == 0:
+            raise ValueError('disturbance needs history steps > 0')
+
+
+HISTORY_CANDIDATES: Tuple[HistoryConfig, ...] = (
+    HistoryConfig(),
+    HistoryConfig(steps=10, gain=1.0),
+    HistoryConfig(steps=10, gain=1.0, disturbance=True, ridge=1e-4),
+    HistoryConfig(steps=10, gain=1.0, disturbance=True, ridge=1e-3),
+    HistoryConfig(steps=10, gain=1.0, disturbance=True, ridge=1e-2),
+)
+"""History settings :func:`select_history` chooses among: no history, the observer over
+the last 10 steps, and that with a disturbance estimate at three ridge weights a decade
+apart (the gain, step count and ridge range from a check of the shipped file on its
+own fit episodes)."""
+
+HISTORY_STEPS = max(c.steps for c in HISTORY_CANDIDATES)
+"""Steps of history the candidates use at most."""
+
+
 class ImpedanceAdapter(JointVelocityAdapter):
     """The fitted impedance model (module doc) as an adapter.
 
     Any N: the arm state carries over from step to step; the Jacobian is refreshed at
-    the predicted position every 15 steps (the chunk length it was fit on).
+    the predicted position every 15 steps (the chunk length it was fit on). A history
+    passed to :meth:`predict` is used as ``history_config`` says (module doc).
     """
 
     name = 'impedance'
 
     def __init__(self, model: ImpedanceModel, metadata: Optional[dict] = None,
                  fk: Optional[ForwardKinematics] = None,
-                 gripper: GripperModel = GripperModel()) -> None:
+                 gripper: GripperModel = GripperModel(),
+                 history: HistoryConfig = HistoryConfig()) -> None:
         """Wrap a fitted :class:`ImpedanceModel` (``metadata``: fit summary, free form)."""
+        if not isinstance(history, HistoryConfig):
+            raise ValueError(f'history must be a HistoryConfig, got {type(history).__name__}')
         self.model = model.eval()
         self.metadata = dict(metadata or {})
         self.gripper = gripper
+        self.history_config = history
         self._fk = fk or model._fk or ForwardKinematics()
         model._fk = self._fk
+
+    def with_history(self, history: HistoryConfig) -> 'ImpedanceAdapter':
+        """Return the same fitted model (shared, not copied) with other history settings."""
+        return ImpedanceAdapter(self.model, self.metadata, self._fk, self.gripper, history)
 
     def predict_gripper(self, g0: np.ndarray, commands: np.ndarray) -> np.ndarray:
         """Gripper positions [..., N] after commands [..., N] from g0 [...] (0 open .. 1)."""
@@ -524,26 +616,116 @@ class ImpedanceAdapter(JointVelocityAdapter):
         """Return the model structure."""
         return self.model.config
 
-    def simulate(self, q0: torch.Tensor, commands: torch.Tensor) -> torch.Tensor:
-        """Positions [M, N, 7] from q0 [M, 7] and normalised commands [M, N, 7] (torch)."""
-        state = None
+    def simulate(self, q0: torch.Tensor, commands: torch.Tensor,
+                 state: Optional[Tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = None,
+                 disturbance: Optional[torch.Tensor] = None
+                 ) -> Tuple[torch.Tensor, Tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """Simulate normalised commands [M, N, 7] from q0 [M, 7] (torch).
+
+        Returns positions [M, N, 7] and the final state (q, w, target); ``state`` None
+        starts with the warm-up from rest; ``disturbance`` [M, 7] or None: a constant
+        external joint torque.
+        """
         out = []
         start = q0
         for first in range(0, commands.shape[1], CHUNK_STEPS):
             with torch.no_grad():
                 frame = flange_frame(self._fk, start.detach())
             block = commands[:, first:first + CHUNK_STEPS]
-            positions, state = self.model(start, block, frame, state)
+            positions, state = self.model(start, block, frame, state, disturbance)
             out.append(positions)
             start = positions[:, -1]
-        return torch.cat(out, dim=1)
+        return torch.cat(out, dim=1), state
 
     def _predict(self, q0: np.ndarray, velocities: np.ndarray) -> np.ndarray:
         """Positions [B, N, 7] from validated q0 [B, 7] and velocities [B, N, 7]."""
         commands = normalize_joint_velocity(velocities)
         with torch.no_grad():
-            positions = self.simulate(torch.from_numpy(q0), torch.from_numpy(commands))
+            positions, _ = self.simulate(torch.from_numpy(q0), torch.from_numpy(commands))
         return positions.numpy()
+
+    def _history_inputs(self, history: AdapterHistory) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Return the last ``steps`` positions [B, P + 1, 7] and normalised commands."""
+        history = history.last(self.history_config.steps)
+        return (torch.from_numpy(history.positions),
+                torch.from_numpy(normalize_joint_velocity(history.velocities)))
+
+    def _estimate(self, positions: torch.Tensor, commands: torch.Tensor) -> torch.Tensor:
+        """Disturbance torque [B, 7] from history positions [B, P + 1, 7] and commands."""
+        batch, steps = commands.shape[:2]
+        start = positions[:, 0]
+        predicted, _ = self.simulate(start, commands)
+        probe = DISTURBANCE_PROBE * torch.eye(ARM_DOF, dtype=torch.float64)
+        probed, _ = self.simulate(start.repeat(ARM_DOF, 1), commands.repeat(ARM_DOF, 1, 1),
+                                  disturbance=probe.repeat_interleave(batch, dim=0))
+        # sensitivity [7 torques, B, P, 7 joints] of the positions to each torque
+        sensitivity = (probed.reshape(ARM_DOF, batch, steps, ARM_DOF) - predicted) / \
+            DISTURBANCE_PROBE
+        residual = positions[:, 1:] - predicted
+        normal = torch.einsum('jbti,kbti->bjk', sensitivity, sensitivity) / steps + \
+            self.history_config.ridge * torch.eye(ARM_DOF, dtype=torch.float64)
+        rhs = torch.einsum('jbti,bti->bj', sensitivity, residual) / steps
+        return torch.linalg.solve(normal, rhs)
+
+    def estimate_disturbance(self, history: AdapterHistory) -> np.ndarray:
+        """Return the external joint torque [7] or [B, 7] (model units) a history implies.
+
+        Estimated from the last ``history_config.steps`` steps (all of them when that
+        is 0) as the module doc says, whether or not ``history_config.disturbance``.
+        """
+        if not isinstance(history, AdapterHistory):
+            raise ValueError(f'history must be an AdapterHistory, got '
+                             f'{type(history).__name__}')
+        batched = history.velocities.ndim == 3
+        if not batched:
+            history = AdapterHistory(history.velocities[None], history.positions[None])
+        steps = self.history_config.steps or history.steps
+        with torch.no_grad():
+            torque = self._estimate(torch.from_numpy(history.last(steps).positions),
+                                    torch.from_numpy(normalize_joint_velocity(
+                                        history.last(steps).velocities)))
+        torque = torque.numpy()
+        return torque if batched else torque[0]
+
+    def _predict_with_history(self, q0: np.ndarray, velocities: np.ndarray,
+                              history: AdapterHistory) -> np.ndarray:
+        """Positions [B, N, 7] with the arm state (and torque) from the history."""
+        if self.history_config.steps == 0:
+            return self._predict(q0, velocities)
+        commands = torch.from_numpy(normalize_joint_velocity(velocities))
+        start = torch.from_numpy(q0)
+        with torch.no_grad():
+            positions, previous = self._history_inputs(history)
+            torque = (self._estimate(positions, previous)
+                      if self.history_config.disturbance else None)
+            q, w, target = self._observe(positions, previous, torque)
+            state = (start, w, start + (target - q))
+            predicted, _ = self.simulate(start, commands, state, torque)
+        return predicted.numpy()
+
+    def _observe(self, positions: torch.Tensor, commands: torch.Tensor,
+                 torque: Optional[torch.Tensor]
+                 ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """State (q, w, target) at ``positions[:, -1]`` after the observer (module doc).
+
+        ``positions`` [B, P + 1, 7], normalised ``commands`` [B, P, 7], ``torque``
+        [B, 7] or None; the Jacobian and payload torque are taken at the measured
+        position every ``frame_refresh`` steps (hybrid) or once at the first.
+        """
+        model = self.model
+        refresh = model.config.frame_refresh if model.config.hybrid else 0
+        gain = float(self.history_config.gain) * CONTROL_HZ
+        state = None
+        for k in range(commands.shape[1]):
+            if state is None or (refresh and k % refresh == 0):
+                frame = flange_frame(self._fk, positions[:, k])
+                segments = model.segments(frame, positions[:, k], torque)
+            if state is None:
+                state = model.initial_state(positions[:, 0], commands[:, 0], segments)
+            q, w, target = model.control_step(state, commands[:, k], segments)
+            error = positions[:, k + 1] - q
+            state = (positions[:, k + 1], w + gain * error, target + error)
+        return state
 
     def to_json(self) -> dict:
         """Return the JSON-ready description: format, config, parameters, metadata."""
@@ -554,6 +736,7 @@ class ImpedanceAdapter(JointVelocityAdapter):
             'parameters': self.model.parameters_dict(),
             'physical': self.model.physical(),
             'gripper': asdict(self.gripper),
+            'history': asdict(self.history_config),
             'metadata': self.metadata,
         }
 
@@ -583,11 +766,12 @@ class ImpedanceAdapter(JointVelocityAdapter):
             model = ImpedanceModel(ImpedanceConfig(**data['config']))
             model.load_parameters_dict(data['parameters'])
             gripper = GripperModel(**data['gripper'])
+            history = HistoryConfig(**data.get('history', {}))  # absent: no history
         except (KeyError, TypeError) as error:
             raise ValueError(f'{source}: malformed impedance adapter ({error})') from error
         except ValueError as error:
             raise ValueError(f'{source}: {error}') from error
-        return cls(model, data.get('metadata'), gripper=gripper)
+        return cls(model, data.get('metadata'), gripper=gripper, history=history)
 
     @classmethod
     def load(cls, path: PathLike) -> 'ImpedanceAdapter':
@@ -748,3 +932,37 @@ def fit_impedance(episodes: Sequence[RecordedEpisode], config: ImpedanceConfig =
         'train_joint_mae_rad': train_mae,
     })
     return adapter
+
+
+def select_history(adapter: ImpedanceAdapter, episodes: Sequence[RecordedEpisode],
+                   candidates: Sequence[HistoryConfig] = HISTORY_CANDIDATES
+                   ) -> ImpedanceAdapter:
+    """Choose the history settings with the lowest joint MAE on ``episodes``.
+
+    Scores each candidate on the episodes' 15-step chunks (every 5th start), each
+    chunk given up to the candidates' largest ``steps`` of what came before it
+    (:func:`~ctrl_world_ros.robot.adapters.evaluation.predict_chunks`); the episodes
+    are typically the ones the adapter was fit on (no held-out data is looked at).
+
+    Returns:
+        the adapter with the chosen settings (the model shared); its metadata's
+        ``history_selection`` holds every candidate's error.
+
+    Raises:
+        ValueError: no candidate, or no 15-step chunk in the episodes.
+
+    """
+    from ctrl_world_ros.robot.adapters.evaluation import predict_chunks  # no import cycle
+    if not candidates:
+        raise ValueError('no history candidate to choose from')
+    chunks = extract_chunks(episodes)
+    if len(chunks) == 0:
+        raise ValueError('no 15-step chunk to choose the history settings on')
+    steps = max(c.steps for c in candidates)
+    errors = [float(np.mean(np.abs(predict_chunks(adapter.with_history(c), chunks, episodes,
+                                                  steps) - chunks.targets)))
+              for c in candidates]
+    best = adapter.with_history(candidates[int(np.argmin(errors))])
+    best.metadata = {**best.metadata, 'history_selection': [
+        {**asdict(c), 'joint_mae_rad': e} for c, e in zip(candidates, errors)]}
+    return best
