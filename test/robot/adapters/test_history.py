@@ -42,7 +42,7 @@ def _commands(seed: int, steps: int) -> np.ndarray:
 
 
 def _episode(seed: int, torque=None, steps: int = 80) -> DroidEpisode:
-    """An episode the model itself produces continuously, optionally under a torque."""
+    """Return an episode the model itself produces continuously, optionally under a torque."""
     v = _commands(seed, steps)
     q0 = READY + np.random.default_rng(seed).uniform(-0.2, 0.2, 7)
     disturbance = None if torque is None else torch.from_numpy(np.asarray(torque))[None]
