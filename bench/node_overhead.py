@@ -141,7 +141,7 @@ def measure_engine_directly(args) -> dict:
 
     from ctrl_world_ros.ros.node_config import WorldModelNodeConfig
     from ctrl_world_ros.ros.world_model_setup import (
-        build_engine, load_world_model, neutral_observation)
+        build_engine, load_initial_observation, load_world_model, robot_description)
 
     torch.set_num_threads(args.threads)
     config = WorldModelNodeConfig(model=args.model, torch_threads=args.threads,
@@ -149,7 +149,10 @@ def measure_engine_directly(args) -> dict:
     loaded = load_world_model(config.model, config.device, config.seed)
     engine = build_engine(config, loaded.model)
     model_config = loaded.model.config
-    engine.reset(neutral_observation(model_config.view_height, model_config.view_width))
+    # the node's own start (the shipped simulator frame, with its rig calibration)
+    observation, _ = load_initial_observation(
+        config, (model_config.view_height, model_config.view_width), robot_description(config))
+    engine.reset(observation)
     times = []
     for chunk in range(args.warmup + args.direct_chunks):
         started = time.perf_counter()
