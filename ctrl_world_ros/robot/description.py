@@ -73,6 +73,12 @@ MODELS = tuple(sorted(_ARM_LIMITS))
 TCP_OFFSET = 0.145
 """Distance of the grasp point (middle of the finger pads) from the flange along z, m."""
 
+FINGER_CLOSING_AXIS = (0.0, 1.0, 0.0)
+"""Direction the fingers move along, in the flange frame (the URDF's finger joint axis)."""
+
+FINGER_PAD_HALF_LENGTH = 0.01
+"""Half the finger pads' length across the closing axis (flange x), m (the URDF's boxes)."""
+
 
 def gripper_to_finger(gripper: Union[float, np.ndarray]) -> Union[float, np.ndarray]:
     """Map DROID gripper position (0 open .. 1 closed) to the finger joint, m.

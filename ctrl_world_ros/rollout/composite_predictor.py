@@ -31,7 +31,7 @@ from ctrl_world_ros.model.composite.model import (
     CompositeWorldModel, unstack_views, warp_views)
 from ctrl_world_ros.robot.arm_geometry import ArmRenderer
 from ctrl_world_ros.robot.camera import RigCalibration
-from ctrl_world_ros.robot.description import RobotDescription
+from ctrl_world_ros.robot.description import gripper_to_finger, RobotDescription
 
 LOGGER = logging.getLogger(__name__)
 GRIPPER_ACTS = 0.25
@@ -170,7 +170,8 @@ class CompositePredictor:
             before, after = grippers[index], grippers[index + 1]
             if self._layer.held is None and before < GRIPPER_ACTS <= after:
                 held, cleared = find_held_object(self._background, self._valid, cameras,
-                                                 self._rig.on_flange, point)
+                                                 self._rig.on_flange, point, flange,
+                                                 float(gripper_to_finger(before)))
                 if held is not None:
                     self._background = cleared
                     LOGGER.debug('holding an object of %.3f m', held.size)

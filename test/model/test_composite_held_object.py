@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from ctrl_world_ros.model.composite.held_object import (
-    find_held_object, HeldObjectLayer, support_height, SUPPORT_STEP)
+    find_held_object, fits_between_fingers, HeldObjectLayer, support_height, SUPPORT_STEP)
 from ctrl_world_ros.model.shipped import SIM_START
 from ctrl_world_ros.robot.arm_geometry import ArmRenderer
 from ctrl_world_ros.robot.camera import project_points
@@ -190,3 +190,53 @@ def test_a_block_let_go_just_above_another_lands_on_its_top(scene):
     assert abs(landed - edge) <= SUPPORT_STEP + 1e-9
     # let go high above it, the search keeps to the lowest surface the views agree on
     assert support_height(memory, valid, cameras, rig.on_flange, xy, 0.15, size) < edge
+
+
+def _lowered(scene):
+    """Return (rig, grasp point, flange) with the hand lowered to 7 cm above the table."""
+    rig, point, flange = scene
+    low = flange.copy()
+    low[2, 3] -= point[2] - 0.07
+    return rig, point - np.array([0.0, 0.0, point[2] - 0.07]), low
+
+
+def test_a_finger_coming_down_on_the_object_grasps_nothing(scene):
+    rig, point, flange = _lowered(scene)
+    closing, pads = flange[:3, 1], flange[:3, 0]  # the fingers' axis, the pads' axis
+    # wholly between the fingers and facing the pads: grasped; a finger on it: not
+    assert fits_between_fingers(0.01 * closing, closing, pads, 0.04, 0.0425)
+    assert not fits_between_fingers(0.03 * closing, closing, pads, 0.04, 0.0425)
+    assert not fits_between_fingers(0.01 * closing, closing, pads, 0.04, 0.02)  # half shut
+    assert fits_between_fingers(0.025 * pads, closing, pads, 0.04, 0.0425)
+    assert not fits_between_fingers(0.035 * pads, closing, pads, 0.04, 0.0425)  # beside
+    cameras = rig.at(flange)
+    valid = np.ones((3, 96, 160), bool)
+    beside, _ = _table_with_block(rig, point + 0.036 * closing)
+    assert find_held_object(beside, valid, cameras, rig.on_flange, point)[0] is not None
+    missed, kept = find_held_object(beside, valid, cameras, rig.on_flange, point, flange)
+    assert missed is None and kept is beside
+
+
+def test_a_grasped_object_is_carried_centred_between_the_fingers(scene):
+    rig, point, flange = _lowered(scene)
+    closing = flange[:3, 1]
+    off_centre = point + 0.02 * closing
+    memory, painted = _table_with_block(rig, off_centre)
+    cameras = rig.at(flange)
+    held, cleared = find_held_object(memory, np.ones(memory.shape[:3], bool), cameras,
+                                     rig.on_flange, point, flange)
+    assert held is not None
+    layer = HeldObjectLayer(rig.on_flange)
+    layer.grasp(held)
+    frame = memory.copy()
+    no_arm = np.zeros(memory.shape[:3], bool)
+    drawn = layer.draw(frame, cleared, no_arm, cameras, point, released=False)
+    before, after = [], []
+    for view in (0, 1):
+        grasp_pixel = project_points(cameras[view], point)[0]
+        for mask, distances in ((painted[view], before), (drawn[view], after)):
+            rows, cols = np.nonzero(mask)
+            distances.append(np.abs([cols.mean(), rows.mean()] - grasp_pixel).max())
+        assert drawn[view].sum() == painted[view].sum()  # the same pixels, moved
+    # off the grasp point, then on it to the pixel (the layer moves whole pixels)
+    assert max(after) <= 1.0 and sum(after) <= sum(before) - 1.0

@@ -9,7 +9,10 @@ change gate. Here the robot's own knowledge moves it:
   background memory's pixels that differ from the memory inpainted there from its
   surroundings, connected to such pixels within :data:`SEARCH_RADIUS` of the grasp
   point's projection and nearer their median colour than the background's, are the
-  object (none: the grasp missed, nothing is held);
+  object (none: the grasp missed, nothing is held). It is held only if it fits between the
+  open fingers (:func:`fits_between_fingers`, its centre triangulated from the two fixed
+  views): where a finger comes down on it, the real gripper closes on nothing. Closing
+  fingers push what they hold to their middle, so it is carried centred between them;
 * while it is held (:meth:`HeldObjectLayer.draw`): a fixed view shows it moved with the
   grasp point's projection, and where it was the background takes its place; a camera on
   the flange shows a cube of the object's size and median colour at the grasp point;
@@ -31,6 +34,8 @@ import cv2
 import numpy as np
 
 from ctrl_world_ros.robot.camera import CameraCalibration, project_points
+from ctrl_world_ros.robot.description import (
+    FINGER_CLOSING_AXIS, FINGER_PAD_HALF_LENGTH, GRIPPER_FINGER_TRAVEL)
 
 SEARCH_RADIUS = 0.035
 """Radius around the grasp point where the held object is looked for, m."""
@@ -102,8 +107,10 @@ def _touching(mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
 
 def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
                      cameras: Sequence[CameraCalibration], on_flange: Sequence[bool],
-                     grasp_point: np.ndarray) -> Tuple[Optional[HeldObject], np.ndarray]:
-    """Return the object at the grasp point (None: nothing there) and the memory without it.
+                     grasp_point: np.ndarray, flange: Optional[np.ndarray] = None,
+                     half_opening: float = GRIPPER_FINGER_TRAVEL
+                     ) -> Tuple[Optional[HeldObject], np.ndarray]:
+    """Return the object at the grasp point (None: nothing held) and the memory without it.
 
     Args:
         memory: [V, H, W, 3] uint8 the background memory.
@@ -111,10 +118,14 @@ def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
         cameras: each view's calibration with the flange at the grasp (model size).
         on_flange: per view, whether its camera rides on the flange.
         grasp_point: [3] the grasp point in the base frame, m.
+        flange: [4, 4] the flange pose at the grasp (the fingers' axes); None: the fingers
+            unknown, whatever is found is held where it is.
+        half_opening: each finger's distance from the grasp point before it closes, m.
 
     Returns:
-        The object, and [V, H, W, 3] the memory with the object's pixels replaced by the
-        inpainted background (the memory itself when nothing is held).
+        The object (anchored centred between the fingers), and [V, H, W, 3] the memory
+        with the object's pixels replaced by the inpainted background (the memory itself
+        when nothing is held).
 
     """
     views, height, width = memory.shape[:3]
@@ -122,7 +133,7 @@ def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
     mask = np.zeros((views, height, width), bool)
     anchor = np.zeros((views, 2))
     cleared = memory.copy()
-    sizes, colours = [], []
+    sizes, edges, colours = [], [], []
     for view in range(views):
         if on_flange[view]:
             continue
@@ -151,12 +162,67 @@ def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
         cleared[view][edge] = background[edge]
         colours.append(memory[view][found])
         sizes.append(float(np.sqrt(found.sum())) * depth / camera.fx)
+        edges.append(max(float(np.sqrt(found.sum())) - 1.0, 1.0) * depth / camera.fx)
     if not colours:
         return None, memory
+    if flange is not None:
+        centre = _triangulated(mask, cameras, on_flange)
+        if centre is not None:
+            flange = np.asarray(flange, np.float64)
+            closing = flange[:3, :3] @ np.asarray(FINGER_CLOSING_AXIS, np.float64)
+            edge = float(np.median(edges))
+            if not fits_between_fingers(centre - grasp_point, closing, flange[:3, 0], edge,
+                                        half_opening):
+                return None, memory
+            # the closing fingers push it to their middle: anchor it there
+            along = float((centre - grasp_point) @ closing)
+            for view in range(views):
+                if mask[view].any():
+                    anchor[view] = project_points(cameras[view],
+                                                  grasp_point + along * closing)[0]
     pixels = np.where(mask[..., None], memory, 0).astype(np.uint8)
     colour = np.median(np.concatenate(colours), axis=0).astype(np.uint8)
     size = float(np.clip(np.median(sizes), *SIZE_RANGE))
     return HeldObject(pixels, mask, anchor, float(grasp_point[2]), colour, size), cleared
+
+
+def fits_between_fingers(offset: np.ndarray, closing_axis: np.ndarray, pad_axis: np.ndarray,
+                         edge: float, half_opening: float) -> bool:
+    """Whether an object of ``edge`` m at ``offset`` [3] m from the grasp point is grasped.
+
+    The open fingers stand ``half_opening`` m either side of the grasp point along the
+    unit ``closing_axis`` [3]; their pads reach :data:`FINGER_PAD_HALF_LENGTH` either side
+    along the unit ``pad_axis`` [3]. The object is grasped when it lies wholly between the
+    fingers (a finger coming down on it stops on its top) and some of it faces the pads.
+    """
+    along = abs(float(np.dot(offset, closing_axis)))
+    across = abs(float(np.dot(offset, pad_axis)))
+    return along + edge / 2.0 <= half_opening and across <= edge / 2.0 + FINGER_PAD_HALF_LENGTH
+
+
+def _triangulated(mask: np.ndarray, cameras: Sequence[CameraCalibration],
+                  on_flange: Sequence[bool]) -> Optional[np.ndarray]:
+    """Return the point [3] (m, base frame) nearest the rays through the first two fixed
+    views' ``mask`` [V, H, W] centroids; None unless two fixed views show it."""
+    rays = []
+    for view, camera in enumerate(cameras):
+        if on_flange[view] or not mask[view].any():
+            continue
+        rows, cols = np.nonzero(mask[view])
+        local = np.array([(cols.mean() - camera.cx) / camera.fx,
+                          (rows.mean() - camera.cy) / camera.fy, 1.0])
+        direction = camera.pose[:3, :3] @ local
+        rays.append((camera.pose[:3, 3], direction / np.linalg.norm(direction)))
+    if len(rays) < 2:
+        return None
+    (first, d1), (second, d2) = rays[:2]
+    cosine = float(d1 @ d2)
+    if abs(cosine) > 0.999:  # (nearly) parallel rays: no depth
+        return None
+    gap = second - first
+    s = (gap @ d1 - cosine * (gap @ d2)) / (1.0 - cosine ** 2)
+    t = (cosine * (gap @ d1) - gap @ d2) / (1.0 - cosine ** 2)
+    return (first + s * d1 + second + t * d2) / 2.0
 
 
 def _grown(mask: np.ndarray) -> np.ndarray:
