@@ -168,17 +168,19 @@ class CompositePredictor:
             cameras = self._rig.at(flange)
             point = renderer.tcp_point(flange)
             before, after = grippers[index], grippers[index + 1]
-            if self._layer.held is None and before < GRIPPER_ACTS <= after:
+            if not self._layer.closed and before < GRIPPER_ACTS <= after:
                 held, cleared = find_held_object(self._background, self._valid, cameras,
                                                  self._rig.on_flange, point, flange,
                                                  float(gripper_to_finger(before)))
-                if held is not None:
+                if held is not None and held.grasped:
                     self._background = cleared
                     LOGGER.debug('holding an object of %.3f m', held.size)
+                elif held is not None:
+                    LOGGER.debug('a finger came down on an object: nothing held')
                 self._layer.grasp(held)
             if self._layer.idle:
                 continue
-            released = self._layer.held is not None and after < GRIPPER_ACTS
+            released = self._layer.closed and after < GRIPPER_ACTS
             filled = np.where(self._valid[..., None], self._background, frame)
             holding = self._layer.held is not None and not released
             if geometry.reference_homography is not None and not holding:
@@ -188,7 +190,7 @@ class CompositePredictor:
                 flange_view = np.array(self._rig.on_flange)[:, None, None] & seen
                 filled = np.where(flange_view[..., None], static, filled)
             surface = 0.0
-            if released:  # it falls onto what is below
+            if released and self._layer.held is not None:  # it falls onto what is below
                 surface = support_height(self._background, self._valid, cameras,
                                          self._rig.on_flange, point[:2],
                                          point[2] - self._layer.held.rest_height,

@@ -214,7 +214,21 @@ def test_a_finger_coming_down_on_the_object_grasps_nothing(scene):
     beside, _ = _table_with_block(rig, point + 0.036 * closing)
     assert find_held_object(beside, valid, cameras, rig.on_flange, point)[0] is not None
     missed, kept = find_held_object(beside, valid, cameras, rig.on_flange, point, flange)
-    assert missed is None and kept is beside
+    assert not missed.grasped and kept is beside  # it stays in the memory
+    # the layer leaves it in the fixed views; the wrist sees it stay below the fingers
+    layer = HeldObjectLayer(rig.on_flange)
+    layer.grasp(missed)
+    assert layer.held is None and layer.closed
+    frame = beside.copy()
+    frame[2, 40:60, 70:90] = BLOCK  # the wrist frame shows it between the fingers
+    static = np.empty_like(frame)
+    static[:] = TABLE
+    no_arm = np.zeros(valid.shape, bool)
+    drawn = layer.draw(frame, static, no_arm, cameras, point, released=False)
+    assert np.array_equal(frame[:2], beside[:2]) and not drawn[:2].any()
+    assert drawn[2, 40:60, 70:90].all() and np.all(frame[2] == TABLE)
+    layer.draw(frame, static, no_arm, cameras, point, released=True)  # the gripper opens
+    assert layer.idle
 
 
 def test_a_grasped_object_is_carried_centred_between_the_fingers(scene):

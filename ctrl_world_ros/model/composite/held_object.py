@@ -11,7 +11,8 @@ change gate. Here the robot's own knowledge moves it:
   point's projection and nearer their median colour than the background's, are the
   object (none: the grasp missed, nothing is held). It is held only if it fits between the
   open fingers (:func:`fits_between_fingers`, its centre triangulated from the two fixed
-  views): where a finger comes down on it, the real gripper closes on nothing. Closing
+  views, where they place it to :data:`FIT_PRECISION`): where a finger comes down on it,
+  the real gripper closes on nothing and it stays (a flange camera sees it stay). Closing
   fingers push what they hold to their middle, so it is carried centred between them;
 * while it is held (:meth:`HeldObjectLayer.draw`): a fixed view shows it moved with the
   grasp point's projection, and where it was the background takes its place; a camera on
@@ -52,6 +53,11 @@ MIN_PIXELS = 3
 SIZE_RANGE = (0.015, 0.08)
 """Bounds of the object's estimated edge, m."""
 
+FIT_PRECISION = 0.01
+"""How precisely (m: the rays' distance, and along the fingers' closing axis) the two fixed
+views must place an object, within :data:`SEARCH_RADIUS` of the grasp point along the
+approach, for the grasp to be judged by whether it fits between the fingers (else it is)."""
+
 SUPPORT_STEP = 0.005
 """Height step of the search for the surface a let-go object lands on, m."""
 
@@ -82,6 +88,8 @@ class HeldObject:
         rest_height: the grasp point's height at the grasp, m (where it comes to rest).
         colour: [3] uint8 the object's median colour.
         size: the object's estimated edge, m.
+        grasped: whether the fingers hold it (False: a finger came down on it; it stays
+            where it is, and a flange camera sees it stay).
 
     """
 
@@ -91,6 +99,7 @@ class HeldObject:
     rest_height: float
     colour: np.ndarray
     size: float
+    grasped: bool = True
 
 
 def _disk(shape: Tuple[int, int], centre: np.ndarray, radius: float) -> np.ndarray:
@@ -110,7 +119,7 @@ def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
                      grasp_point: np.ndarray, flange: Optional[np.ndarray] = None,
                      half_opening: float = GRIPPER_FINGER_TRAVEL
                      ) -> Tuple[Optional[HeldObject], np.ndarray]:
-    """Return the object at the grasp point (None: nothing held) and the memory without it.
+    """Return the object at the grasp point (None: nothing there) and the memory without it.
 
     Args:
         memory: [V, H, W, 3] uint8 the background memory.
@@ -123,9 +132,9 @@ def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
         half_opening: each finger's distance from the grasp point before it closes, m.
 
     Returns:
-        The object (anchored centred between the fingers), and [V, H, W, 3] the memory
-        with the object's pixels replaced by the inpainted background (the memory itself
-        when nothing is held).
+        The object (anchored centred between the fingers; ``grasped`` False when it does
+        not fit between them), and [V, H, W, 3] the memory with the object's pixels
+        replaced by the inpainted background (the memory itself when nothing is held).
 
     """
     views, height, width = memory.shape[:3]
@@ -165,24 +174,26 @@ def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
         edges.append(max(float(np.sqrt(found.sum())) - 1.0, 1.0) * depth / camera.fx)
     if not colours:
         return None, memory
+    pixels = np.where(mask[..., None], memory, 0).astype(np.uint8)
+    colour = np.median(np.concatenate(colours), axis=0).astype(np.uint8)
+    size = float(np.clip(np.median(sizes), *SIZE_RANGE))
     if flange is not None:
-        centre = _triangulated(mask, cameras, on_flange)
-        if centre is not None:
-            flange = np.asarray(flange, np.float64)
-            closing = flange[:3, :3] @ np.asarray(FINGER_CLOSING_AXIS, np.float64)
+        flange = np.asarray(flange, np.float64)
+        closing = flange[:3, :3] @ np.asarray(FINGER_CLOSING_AXIS, np.float64)
+        centre, spread = _triangulated(mask, cameras, on_flange, closing)
+        if centre is not None and spread <= FIT_PRECISION and abs(
+                float((centre - grasp_point) @ flange[:3, 2])) <= SEARCH_RADIUS:
             edge = float(np.median(edges))
             if not fits_between_fingers(centre - grasp_point, closing, flange[:3, 0], edge,
                                         half_opening):
-                return None, memory
+                return HeldObject(pixels, mask, anchor, float(grasp_point[2]), colour, size,
+                                  grasped=False), memory
             # the closing fingers push it to their middle: anchor it there
             along = float((centre - grasp_point) @ closing)
             for view in range(views):
                 if mask[view].any():
                     anchor[view] = project_points(cameras[view],
                                                   grasp_point + along * closing)[0]
-    pixels = np.where(mask[..., None], memory, 0).astype(np.uint8)
-    colour = np.median(np.concatenate(colours), axis=0).astype(np.uint8)
-    size = float(np.clip(np.median(sizes), *SIZE_RANGE))
     return HeldObject(pixels, mask, anchor, float(grasp_point[2]), colour, size), cleared
 
 
@@ -201,28 +212,55 @@ def fits_between_fingers(offset: np.ndarray, closing_axis: np.ndarray, pad_axis:
 
 
 def _triangulated(mask: np.ndarray, cameras: Sequence[CameraCalibration],
-                  on_flange: Sequence[bool]) -> Optional[np.ndarray]:
-    """Return the point [3] (m, base frame) nearest the rays through the first two fixed
-    views' ``mask`` [V, H, W] centroids; None unless two fixed views show it."""
-    rays = []
+                  on_flange: Sequence[bool], axis: np.ndarray
+                  ) -> Tuple[Optional[np.ndarray], float]:
+    """Return the object's centre [3] (m, base frame) from the first two fixed views.
+
+    The point nearest the rays through ``mask`` [V, H, W]'s centroids, and how precise it
+    is (m): the larger of the rays' distance there and how far along the unit ``axis``
+    [3] it moves when a centroid moves by half a pixel; (None, inf) unless two fixed
+    views show the object.
+    """
+    centroids = []
     for view, camera in enumerate(cameras):
-        if on_flange[view] or not mask[view].any():
-            continue
-        rows, cols = np.nonzero(mask[view])
-        local = np.array([(cols.mean() - camera.cx) / camera.fx,
-                          (rows.mean() - camera.cy) / camera.fy, 1.0])
+        if not on_flange[view] and mask[view].any():
+            rows, cols = np.nonzero(mask[view])
+            centroids.append((camera, np.array([cols.mean(), rows.mean()])))
+    if len(centroids) < 2:
+        return None, float('inf')
+    centre = _nearest_to_rays(centroids[:2])
+    if centre is None:
+        return None, float('inf')
+    centre, gap = centre
+    spread = gap  # rays that miss each other: the masks are not of one object
+    for index in range(2):
+        for step in ((0.5, 0.0), (0.0, 0.5)):
+            moved = list(centroids[:2])
+            moved[index] = (moved[index][0], moved[index][1] + np.array(step))
+            other = _nearest_to_rays(moved)
+            if other is None:
+                return None, float('inf')
+            spread = max(spread, abs(float((other[0] - centre) @ axis)))
+    return centre, spread
+
+
+def _nearest_to_rays(pixels) -> Optional[Tuple[np.ndarray, float]]:
+    """Return the point [3] nearest two cameras' rays through pixels ((camera, [2]) x 2)
+    and the rays' distance there, m; None for parallel rays."""
+    rays = []
+    for camera, (u, v) in pixels:
+        local = np.array([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, 1.0])
         direction = camera.pose[:3, :3] @ local
         rays.append((camera.pose[:3, 3], direction / np.linalg.norm(direction)))
-    if len(rays) < 2:
-        return None
-    (first, d1), (second, d2) = rays[:2]
+    (first, d1), (second, d2) = rays
     cosine = float(d1 @ d2)
     if abs(cosine) > 0.999:  # (nearly) parallel rays: no depth
         return None
     gap = second - first
     s = (gap @ d1 - cosine * (gap @ d2)) / (1.0 - cosine ** 2)
     t = (cosine * (gap @ d1) - gap @ d2) / (1.0 - cosine ** 2)
-    return (first + s * d1 + second + t * d2) / 2.0
+    on_first, on_second = first + s * d1, second + t * d2
+    return (on_first + on_second) / 2.0, float(np.linalg.norm(on_first - on_second))
 
 
 def _grown(mask: np.ndarray) -> np.ndarray:
@@ -354,6 +392,7 @@ class HeldObjectLayer:
         # frame may show it (its last drawing, and what the arm hid of earlier ones)
         self._last: Optional[np.ndarray] = None  # the same for the next chunk
         self._resting: Optional[Tuple[np.ndarray, np.ndarray]] = None  # mask, pixels
+        self._missed: Optional[np.ndarray] = None  # [3] the colour of what a finger is on
 
     @property
     def held(self) -> Optional[HeldObject]:
@@ -361,12 +400,23 @@ class HeldObjectLayer:
         return self._held
 
     @property
+    def closed(self) -> bool:
+        """Return whether a grasp is on (an object held, or a finger on one) until let go."""
+        return self._held is not None or self._missed is not None
+
+    @property
     def idle(self) -> bool:
-        """Return whether nothing is held or resting where it was let go (draw is a no-op)."""
-        return self._held is None and self._resting is None
+        """Return whether nothing is held, missed or resting where let go (draw: a no-op)."""
+        return not self.closed and self._resting is None
 
     def grasp(self, held: Optional[HeldObject]) -> None:
-        """Start holding ``held`` (from :func:`find_held_object`; None: the grasp missed)."""
+        """Start holding ``held`` (from :func:`find_held_object`; None: nothing there).
+
+        An object ``held`` that is not ``grasped`` stays where it is until the gripper
+        opens; a flange camera sees the static world where the frame shows its colour.
+        """
+        self._missed = None if held is None or held.grasped else held.colour
+        held = held if held is not None and held.grasped else None
         self._held = held
         self._resting = None
         self._cube = None
@@ -414,6 +464,16 @@ class HeldObjectLayer:
         held = self._held
         drawn = np.zeros(frame.shape[:3], bool)
         fixed = ~self._on_flange
+        if self._missed is not None:
+            if released:
+                self._missed = None
+                return drawn
+            for view in np.flatnonzero(self._on_flange):  # it stays below the fingers
+                distance = np.linalg.norm(frame[view].astype(np.float32)
+                                          - self._missed.astype(np.float32), axis=-1)
+                drawn[view] = distance < COLOUR_THRESHOLD
+                frame[view][drawn[view]] = background[view][drawn[view]]
+            return drawn
         if held is not None:
             grasp_point = np.asarray(grasp_point, np.float64)
             point = (np.array([grasp_point[0], grasp_point[1],
