@@ -47,11 +47,23 @@ EXTENT = 2.0
 COLOUR_THRESHOLD = 40.0
 """RGB distance (0-255 scale) from the inpainted background above which a pixel is object."""
 
+CHROMA_THRESHOLD = 0.12
+"""Chromaticity distance (RGB over its sum) within which a flange camera's pixel shows an
+object's colour, lit or shaded (its colour there differs from the fixed views')."""
+
+MIN_BRIGHTNESS = 60.0
+"""RGB sum (0-765) below which a pixel is too dark for its chromaticity to tell."""
+
 MIN_PIXELS = 3
 """Object pixels a fixed view needs to count as showing the object."""
 
 SIZE_RANGE = (0.015, 0.08)
 """Bounds of the object's estimated edge, m."""
+
+FINGER_SLIP = 0.003
+"""How far (m) a finger may come down on an object's edge and still push it between the
+fingers (chosen on the simulator's grasps of selection seeds: from 2 mm on, none of the
+67 it held is judged missed from the images)."""
 
 FIT_PRECISION = 0.01
 """How precisely (m: the rays' distance, and along the fingers' closing axis) the two fixed
@@ -71,6 +83,10 @@ TOP_WINDOW = 0.015
 TOP_MARGIN = 20.0
 """How much more (mean RGB distance) the views may disagree on a solid's top than at the
 height they agree on best."""
+
+RUN_MARGIN = 4.0
+"""How much more (mean RGB distance) the views may disagree a little above or below a
+solid's top than on it, for those heights to count as the same flat top."""
 
 TOP_PEAK = 10.0
 """How much more (mean RGB distance) the views must disagree somewhere between the lowest
@@ -203,12 +219,14 @@ def fits_between_fingers(offset: np.ndarray, closing_axis: np.ndarray, pad_axis:
 
     The open fingers stand ``half_opening`` m either side of the grasp point along the
     unit ``closing_axis`` [3]; their pads reach :data:`FINGER_PAD_HALF_LENGTH` either side
-    along the unit ``pad_axis`` [3]. The object is grasped when it lies wholly between the
-    fingers (a finger coming down on it stops on its top) and some of it faces the pads.
+    along the unit ``pad_axis`` [3]. The object is grasped when it lies between the
+    fingers (a finger coming down on it stops on its top; by :data:`FINGER_SLIP` on its
+    edge, it pushes it in) and some of it faces the pads.
     """
     along = abs(float(np.dot(offset, closing_axis)))
     across = abs(float(np.dot(offset, pad_axis)))
-    return along + edge / 2.0 <= half_opening and across <= edge / 2.0 + FINGER_PAD_HALF_LENGTH
+    return along + edge / 2.0 <= half_opening + FINGER_SLIP and \
+        across <= edge / 2.0 + FINGER_PAD_HALF_LENGTH
 
 
 def _triangulated(mask: np.ndarray, cameras: Sequence[CameraCalibration],
@@ -284,14 +302,16 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     bowl's floor, on the table they see the same points. The surface is the lowest height
     whose disagreement is within :data:`SUPPORT_MARGIN` of the least (the table, a bowl's
     floor), unless a solid's top lies just below the object let go: the best-agreeing
-    height within :data:`TOP_WINDOW` of ``highest``, above the lowest one and below
-    ``highest`` (a minimum, not a disagreement still falling at the object), within
-    :data:`TOP_MARGIN` of the least, with a disagreement at least :data:`TOP_PEAK` higher
-    somewhere between the two (the solid's inside), and seen in both views on something
-    other than what surrounds the footprint (:func:`_seen_on_an_object`). The sides of
-    a plain block look alike in both views at table height, so without that test a block
-    stacked on it would sink to the table. 0 when fewer than two fixed views see the
-    footprint.
+    height within :data:`TOP_WINDOW` of ``highest``, below ``highest`` (a minimum, not a
+    disagreement still falling at the object), within :data:`TOP_MARGIN` of the least,
+    with its run of heights that agree as well (:func:`_agreeing_run`) above the lowest
+    one and a disagreement at least :data:`TOP_PEAK` higher somewhere between (the solid's
+    inside), or with the lowest one on that run; a run at most twice :data:`TOP_WINDOW`
+    long (a bowl's uniform inside agrees all the way up); and seen in both views on something
+    other than what surrounds the footprint (:func:`_seen_on_an_object`). A top is the
+    middle of its run. The sides of a plain block look alike in both views at table
+    height, so without that test a block stacked on it would sink to the table. 0 when
+    fewer than two fixed views see the footprint.
 
     Args:
         memory: [V, H, W, 3] uint8 the background memory.
@@ -333,13 +353,34 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     lowest = int(np.argmax(disagreement <= least + SUPPORT_MARGIN))
     start = int(np.searchsorted(levels, levels[-1] - TOP_WINDOW - 1e-9))
     top = start + int(np.argmin(disagreement[start:]))
-    if lowest < top < len(levels) - 1 and disagreement[top] <= least + TOP_MARGIN and \
-            disagreement[lowest:top].max() >= disagreement[top] + TOP_PEAK and all(
-                _seen_on_an_object(memory[view], cameras[view], pixels[top][index],
-                                   np.append(np.asarray(xy, np.float64)[:2], levels[top]), size)
-                for index, view in enumerate(views)):
-        return float(levels[top])
+    low, high = _agreeing_run(disagreement, top)
+    solid_top = lowest < low and top < len(levels) - 1 and \
+        disagreement[top] <= least + TOP_MARGIN and \
+        disagreement[lowest:top].max() >= disagreement[top] + TOP_PEAK
+    on_its_run = 0 < lowest and low <= lowest  # the lowest agreement is that top's
+    flat = levels[high] - levels[low] <= 2.0 * TOP_WINDOW  # not a bowl's uniform inside
+    if (solid_top or on_its_run) and flat and all(
+            _seen_on_an_object(memory[view], cameras[view], pixels[top][index],
+                               np.append(np.asarray(xy, np.float64)[:2], levels[top]), size)
+            for index, view in enumerate(views)):
+        return float(levels[low] + levels[high]) / 2.0
     return float(levels[lowest])
+
+
+def _agreeing_run(disagreement: np.ndarray, index: int) -> Tuple[int, int]:
+    """Return the first and last level of the run about ``index`` that agree as well.
+
+    The levels next to ``index`` whose disagreement is within :data:`RUN_MARGIN` of its
+    own: the views see a flat top alike a little above and below it, so the top is taken
+    in the run's middle.
+    """
+    limit = disagreement[index] + RUN_MARGIN
+    low = high = index
+    while low > 0 and disagreement[low - 1] <= limit:
+        low -= 1
+    while high < len(disagreement) - 1 and disagreement[high + 1] <= limit:
+        high += 1
+    return low, high
 
 
 def _seen_on_an_object(image: np.ndarray, camera: CameraCalibration, uv: np.ndarray,
@@ -358,6 +399,21 @@ def _seen_on_an_object(image: np.ndarray, camera: CameraCalibration, uv: np.ndar
     distance = np.linalg.norm(image[uv[:, 1], uv[:, 0]].astype(np.float32)
                               - background[uv[:, 1], uv[:, 0]].astype(np.float32), axis=-1)
     return bool(np.median(distance) > COLOUR_THRESHOLD)
+
+
+def _of_colour(image: np.ndarray, colour: np.ndarray) -> np.ndarray:
+    """Return [H, W] bool: the pixels of ``image`` [H, W, 3] uint8 of ``colour`` [3] lit or shaded.
+
+    Their chromaticity (RGB over its sum) is within :data:`CHROMA_THRESHOLD` of the
+    colour's, and they are not too dark to tell (RGB sum at least :data:`MIN_BRIGHTNESS`).
+    """
+    pixels = image.astype(np.float32)
+    total = pixels.sum(axis=-1)
+    target = np.asarray(colour, np.float32)
+    target = target / max(float(target.sum()), 1.0)
+    chroma = pixels / np.maximum(total, 1.0)[..., None]
+    return (np.linalg.norm(chroma - target, axis=-1) < CHROMA_THRESHOLD) & (
+        total >= MIN_BRIGHTNESS)
 
 
 def _shifted(image: np.ndarray, offset: np.ndarray) -> np.ndarray:
@@ -469,9 +525,7 @@ class HeldObjectLayer:
                 self._missed = None
                 return drawn
             for view in np.flatnonzero(self._on_flange):  # it stays below the fingers
-                distance = np.linalg.norm(frame[view].astype(np.float32)
-                                          - self._missed.astype(np.float32), axis=-1)
-                drawn[view] = distance < COLOUR_THRESHOLD
+                drawn[view] = _of_colour(frame[view], self._missed)
                 frame[view][drawn[view]] = background[view][drawn[view]]
             return drawn
         if held is not None:
