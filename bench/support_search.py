@@ -5,14 +5,17 @@ views agree on (:func:`ctrl_world_ros.model.composite.held_object.support_height
 scores that search where the truth is known: for every simulator episode's first frame
 (scaled to the model's view size, with its rig calibration) it searches above the bowl's
 centre (true surface: the bowl's floor, 1 cm) and above every block on the table (true
-surface: the block's top) up to ``--highest`` m, and compares with the simulator's
-object state (used for scoring only). Prints one JSON line per surface and a last one
-with the summary: how many were found within ``--tolerance`` m, the mean absolute
-error, by kind (bowl, block).
+surface: the block's top) up to ``--highest`` m, or with ``--clearance C`` from where the
+scripted expert lets an object go (its bottom C above a block's top, or above the bowl's
+rim by 1 cm + C), and compares with the simulator's object state (used for scoring
+only). Prints one JSON line per surface and a last one with the summary: how many were
+found within ``--tolerance`` m, the mean absolute error, by kind (bowl, block).
 
 Example::
 
     python bench/support_search.py --tasks pick_place stack --seeds 4 --first-seed 500
+    python bench/support_search.py --tasks pick_place stack --seeds 40 --first-seed 540 \
+        --clearance 0.012
 """
 
 import argparse
@@ -24,9 +27,13 @@ import numpy as np
 from ctrl_world_ros.model.composite.config import get_composite_config
 from ctrl_world_ros.model.composite.held_object import support_height
 from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
+from ctrl_world_ros.sim.vocabulary import SceneSpec
 
 BOWL_FLOOR = 0.01
 """Height of the simulator bowl's floor above the table, m (``sim/scene.py``)."""
+
+BOWL_RIM = SceneSpec().bowl_height
+"""Height of the simulator bowl's rim above the table, m."""
 
 PARKED_BELOW = -0.1
 """Objects a task does not use are parked under the table (z below this, m)."""
@@ -54,6 +61,9 @@ def main() -> None:
     parser.add_argument('--highest', type=float, default=0.07,
                         help='highest surface searched, m (the layer: the bottom of the object '
                              'let go)')
+    parser.add_argument('--clearance', type=float, default=None,
+                        help='search from this far (m) above where the expert puts an '
+                             'object (instead of --highest)')
     parser.add_argument('--tolerance', type=float, default=0.01, help='m')
     parser.add_argument('--config', default='default', help='model config (its view size)')
     args = parser.parse_args()
@@ -70,8 +80,12 @@ def main() -> None:
                               for name in env.config.views])
             valid = np.ones(views.shape[:3], bool)
             for name, kind, xy, truth, size in surfaces(env):
+                highest = args.highest
+                if args.clearance is not None:
+                    put_on = BOWL_RIM + 0.01 if kind == 'bowl' else truth
+                    highest = put_on + args.clearance
                 found = support_height(views, valid, rig.cameras, rig.on_flange, xy,
-                                       args.highest, size)
+                                       highest, size)
                 row = {'task': task, 'seed': seed, 'object': name, 'kind': kind,
                        'true_m': round(float(truth), 4), 'found_m': round(float(found), 4),
                        'error_m': round(float(found - truth), 4)}
