@@ -195,6 +195,11 @@ class CompositePredictor:
                                          self._rig.on_flange, point[:2],
                                          point[2] - self._layer.held.rest_height,
                                          self._layer.held.size)
+            if self._layer.missed and not released:
+                # nothing held: what is below the fingers stays (the memory) in fixed views
+                below = geometry.carry_future[index] & ~arm[index] & self._valid & ~np.array(
+                    self._rig.on_flange)[:, None, None]
+                frame[below] = self._background[below]
             shown[index] = self._layer.draw(frame, filled, arm[index], cameras, point,
                                             released, geometry.shift[index], surface)
             if released:

@@ -306,8 +306,8 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     disagreement still falling at the object), within :data:`TOP_MARGIN` of the least,
     with its run of heights that agree as well (:func:`_agreeing_run`) above the lowest
     one and a disagreement at least :data:`TOP_PEAK` higher somewhere between (the solid's
-    inside), or with the lowest one on that run; a run at most twice :data:`TOP_WINDOW`
-    long (a bowl's uniform inside agrees all the way up); and seen in both views on something
+    inside); a run at most twice :data:`TOP_WINDOW` long (a bowl's uniform inside agrees
+    all the way up); and seen in both views on something
     other than what surrounds the footprint (:func:`_seen_on_an_object`). A top is the
     middle of its run. The sides of a plain block look alike in both views at table
     height, so without that test a block stacked on it would sink to the table. 0 when
@@ -357,9 +357,8 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     solid_top = lowest < low and top < len(levels) - 1 and \
         disagreement[top] <= least + TOP_MARGIN and \
         disagreement[lowest:top].max() >= disagreement[top] + TOP_PEAK
-    on_its_run = 0 < lowest and low <= lowest  # the lowest agreement is that top's
     flat = levels[high] - levels[low] <= 2.0 * TOP_WINDOW  # not a bowl's uniform inside
-    if (solid_top or on_its_run) and flat and all(
+    if solid_top and flat and all(
             _seen_on_an_object(memory[view], cameras[view], pixels[top][index],
                                np.append(np.asarray(xy, np.float64)[:2], levels[top]), size)
             for index, view in enumerate(views)):
@@ -454,6 +453,11 @@ class HeldObjectLayer:
     def held(self) -> Optional[HeldObject]:
         """Return the held object (None: nothing held)."""
         return self._held
+
+    @property
+    def missed(self) -> bool:
+        """Return whether a finger is on an object (grasped, but nothing held)."""
+        return self._missed is not None
 
     @property
     def closed(self) -> bool:
