@@ -9,6 +9,14 @@ episode's calibration, :mod:`ctrl_world_ros.rollout.composite_predictor`) and th
 Ctrl-World models (``svd``, ``latent_default``: history selected from the latent frame
 memory, then decoded). ``step_joints`` imagines a given joint trajectory instead of
 commands (open-loop evaluation on recorded joints). Plain torch/numpy: no ROS.
+
+An adapter that uses what came before a chunk (``history_steps`` P > 0, e.g.
+``impedance_history``) is given it (:class:`~ctrl_world_ros.robot.adapters.base.AdapterHistory`):
+the engine keeps the last P commands it executed and the joint positions it reported
+(after the joint-limit clip), across chunks. ``reset`` clears them (a new episode or
+initial observation), and so does ``step_joints`` (its joints come with no commands);
+until P steps have run since then the adapter gets the fewer there are (none in the
+first chunk: it predicts as without a history).
 """
 
 from dataclasses import dataclass, field
@@ -22,7 +30,8 @@ from ctrl_world_ros.model.composite.model import CompositeWorldModel
 from ctrl_world_ros.model.sampler import get_sampler_preset, SamplerConfig
 from ctrl_world_ros.model.world_model import CtrlWorldModel
 from ctrl_world_ros.robot.actions import CONTROL_HZ
-from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
+from ctrl_world_ros.robot.adapters.base import (AdapterHistory, HistoryBuffer,
+                                                JointVelocityAdapter)
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
 from ctrl_world_ros.rollout.chunking import ChunkConfig, frame_schedule, pad_chunk
 from ctrl_world_ros.rollout.composite_predictor import CompositePredictor
@@ -130,6 +139,7 @@ class ImaginationEngine:
                              f'takes {model_config.num_history}')
         self._model = model.eval()
         self._adapter = adapter
+        self._commands = HistoryBuffer(adapter.history_steps)
         self._kinematics = kinematics
         self._config = config
         self._chunk = ChunkConfig(
@@ -144,6 +154,11 @@ class ImaginationEngine:
         self._text: Optional[torch.Tensor] = None
         self._lower = kinematics.description.position_lower
         self._upper = kinematics.description.position_upper
+
+    @property
+    def adapter_history(self) -> Optional[AdapterHistory]:
+        """Return the history the next ``step`` gives the adapter (None: none)."""
+        return self._commands.history()
 
     @property
     def model(self) -> Union[CtrlWorldModel, CompositeWorldModel]:
@@ -202,6 +217,7 @@ class ImaginationEngine:
         self._image = observation.images
         self._state = RobotState(observation.joint_position, np.zeros(7),
                                  observation.gripper_position, pose, 0)
+        self._commands.reset(observation.joint_position)
         return self._state
 
     def step(self, velocities: np.ndarray, gripper: np.ndarray,
@@ -217,15 +233,19 @@ class ImaginationEngine:
         """
         self._require_episode()
         chunk = pad_chunk(velocities, gripper, self._chunk)
-        joints = self._adapter.predict(self._state.joint_position, chunk.velocities)
-        return self._imagine(joints, chunk.gripper, chunk.num_valid, should_stop)
+        joints = self._adapter.predict(self._state.joint_position, chunk.velocities,
+                                       self._commands.history())
+        prediction = self._imagine(joints, chunk.gripper, chunk.num_valid, should_stop)
+        self._commands.record(chunk.velocities[:chunk.num_valid], prediction.joint_position)
+        return prediction
 
     def step_joints(self, joints: np.ndarray, gripper: np.ndarray,
                     should_stop: StopCheck = None) -> ChunkPrediction:
         """Imagine one chunk along given joints [N, 7] (rad) and gripper [N]; N <= chunk_steps.
 
         The adapter is bypassed (open-loop evaluation on a recorded trajectory); a short
-        chunk holds its last joints, as a short command chunk holds still.
+        chunk holds its last joints, as a short command chunk holds still. The adapter's
+        command history restarts at the chunk's last joints (no commands are known).
         """
         self._require_episode()
         joints = np.asarray(joints, dtype=np.float64)
@@ -238,7 +258,9 @@ class ImaginationEngine:
         count = joints.shape[0]
         padded = np.concatenate([joints, np.repeat(joints[-1:], steps - count, axis=0)])
         grippers = np.concatenate([gripper, np.repeat(gripper[-1:], steps - count)])
-        return self._imagine(padded, grippers, count, should_stop)
+        prediction = self._imagine(padded, grippers, count, should_stop)
+        self._commands.reset(self._state.joint_position)
+        return prediction
 
     def _imagine(self, joints: np.ndarray, gripper: np.ndarray, count: int,
                  should_stop: StopCheck) -> ChunkPrediction:

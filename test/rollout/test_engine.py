@@ -110,3 +110,49 @@ def test_bad_inputs_are_refused(model, kinematics):
     with pytest.raises(ValueError, match='history'):
         ImaginationEngine(model, load_adapter('naive'), kinematics,
                           ImaginationConfig(history=HistoryConfig(indices=(0, -2, -1))))
+
+
+def test_the_engine_gives_a_history_adapter_its_last_commands_and_reported_joints(
+        model, kinematics):
+    adapter = load_adapter('impedance_history')
+    plain = load_adapter('impedance')
+    config = ImaginationConfig(sampler=with_overrides(get_sampler_preset('fast'), steps=1),
+                               history=HistoryConfig(mode='stride', indices=(0, -1)))
+    engine = ImaginationEngine(model, adapter, kinematics, config)
+    engine.reset(_observation())
+    assert engine.adapter_history is None
+    rng = np.random.default_rng(1)
+    commands = [rng.uniform(-0.4, 0.4, (count, 7)) for count in (4, 15, 15)]
+    first = engine.step(commands[0], np.zeros(4))  # no history yet: as without one
+    np.testing.assert_array_equal(first.joint_position,
+                                  plain.predict(DROID_RESET_POSE, commands[0]))
+    short = engine.adapter_history  # the 4 steps there are so far
+    np.testing.assert_array_equal(short.velocities, commands[0])
+    np.testing.assert_array_equal(short.positions,
+                                  np.concatenate([[DROID_RESET_POSE], first.joint_position]))
+    second = engine.step(commands[1], np.zeros(15))
+    history = engine.adapter_history  # P = 10 of the 19 steps run
+    reported = np.concatenate([[DROID_RESET_POSE], first.joint_position,
+                               second.joint_position])
+    np.testing.assert_array_equal(history.velocities,
+                                  np.concatenate(commands[:2])[-10:])
+    np.testing.assert_array_equal(history.positions, reported[-11:])
+    third = engine.step(commands[2], np.zeros(15))
+    q0 = second.joint_position[-1]
+    np.testing.assert_array_equal(third.joint_position,
+                                  adapter.predict(q0, commands[2], history))
+    assert np.abs(third.joint_position - plain.predict(q0, commands[2])).max() > 1e-4
+    engine.reset(_observation())  # a new episode forgets the last one's commands
+    assert engine.adapter_history is None
+    again = engine.step(commands[1], np.zeros(15))
+    np.testing.assert_array_equal(again.joint_position,
+                                  plain.predict(DROID_RESET_POSE, commands[1]))
+    engine.step_joints(again.joint_position[:3], np.zeros(3))  # joints without commands
+    assert engine.adapter_history is None
+
+
+def test_an_adapter_without_history_gets_none(model, kinematics):
+    engine = _engine(model, kinematics)
+    engine.reset(_observation())
+    engine.step(np.zeros((15, 7)), np.zeros(15))
+    assert engine.adapter_history is None

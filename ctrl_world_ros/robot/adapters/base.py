@@ -6,6 +6,8 @@ it returns the measured joints one control step after each command (steps 1..N).
 A caller that knows what came before the chunk (the commands it sent and the joints
 measured or reported then) may pass it as an :class:`AdapterHistory`; adapters that
 cannot use it ignore it (their prediction is the same with or without it).
+:class:`HistoryBuffer` keeps such a history for a caller that runs chunk after chunk
+(the imagination engine, the closed-loop check of ``adapter eval --closed-loop``).
 """
 
 import abc
@@ -117,6 +119,66 @@ class AdapterHistory:
                               self.positions[..., -keep - 1:, :])
 
 
+class HistoryBuffer:
+    """The last P commands a caller executed and the P + 1 joint positions around them.
+
+    A caller that runs an adapter chunk after chunk (one robot, unbatched) starts it at
+    the episode's first joints (:meth:`reset`), records each executed chunk's commands
+    and the positions it reported after them (:meth:`record`), and passes
+    :meth:`history` to the next prediction. Until P steps have been recorded the
+    history holds the fewer steps there are (none right after :meth:`reset`: the
+    adapter then predicts as without a history); with P = 0 it is always None.
+    """
+
+    def __init__(self, steps: int) -> None:
+        """Keep at most ``steps`` (P >= 0) commands; starts empty (no position)."""
+        if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
+            raise ValueError(f'history steps must be an int >= 0, got {steps!r}')
+        self._steps = steps
+        self._velocities = np.zeros((0, ARM_DOF))
+        self._positions = np.zeros((0, ARM_DOF))
+
+    @property
+    def steps(self) -> int:
+        """Return P, the most commands kept."""
+        return self._steps
+
+    def reset(self, q0: np.ndarray) -> None:
+        """Forget everything; the next chunk starts at ``q0`` [7] (rad)."""
+        q0 = np.array(q0, dtype=np.float64).reshape(-1)
+        if q0.shape != (ARM_DOF,) or not np.all(np.isfinite(q0)):
+            raise ValueError(f'q0 must be {ARM_DOF} finite joint positions, got {q0!r}')
+        self._velocities = np.zeros((0, ARM_DOF))
+        self._positions = q0[None]
+
+    def record(self, velocities: np.ndarray, positions: np.ndarray) -> None:
+        """Append executed commands [n, 7] and the positions [n, 7] reported after each.
+
+        Raises:
+            ValueError: no :meth:`reset` before, or shapes that differ or are not [n, 7].
+
+        """
+        velocities = np.array(velocities, dtype=np.float64)
+        positions = np.array(positions, dtype=np.float64)
+        if len(self._positions) == 0:
+            raise ValueError('reset the history buffer with the first joints before recording')
+        if velocities.ndim != 2 or velocities.shape[1] != ARM_DOF or \
+                positions.shape != velocities.shape:
+            raise ValueError(f'record needs velocities and positions of one shape [n, '
+                             f'{ARM_DOF}], got {list(velocities.shape)} and '
+                             f'{list(positions.shape)}')
+        velocities = np.concatenate([self._velocities, velocities])
+        positions = np.concatenate([self._positions, positions])
+        self._velocities = velocities[max(0, len(velocities) - self._steps):]
+        self._positions = positions[max(0, len(positions) - self._steps - 1):]
+
+    def history(self) -> Optional['AdapterHistory']:
+        """Return what was recorded (up to P steps), or None when it holds no step."""
+        if self._steps == 0 or len(self._velocities) == 0:
+            return None
+        return AdapterHistory(self._velocities, self._positions)
+
+
 def check_history(q0: np.ndarray, history: Optional[AdapterHistory],
                   batched: bool) -> Optional[AdapterHistory]:
     """Validate a history against validated q0 [B, 7]; return it batched ([B, P, 7]).
@@ -176,6 +238,11 @@ class JointVelocityAdapter(abc.ABC):
     """
 
     name: str = 'adapter'
+
+    @property
+    def history_steps(self) -> int:
+        """Return the previous steps P of history the adapter uses (0: it ignores one)."""
+        return 0
 
     def predict(self, q0: np.ndarray, velocities: np.ndarray,
                 history: Optional[AdapterHistory] = None) -> np.ndarray:

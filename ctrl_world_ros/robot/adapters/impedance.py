@@ -575,6 +575,11 @@ the last 10 steps, and that with a disturbance estimate at three ridge weights a
 apart (the gain, step count and ridge range from a check of the shipped file on its
 own fit episodes)."""
 
+OBSERVER_HISTORY = HistoryConfig(steps=10, gain=1.0, disturbance=True, ridge=1e-3)
+"""The history settings of the ``impedance_history`` adapter spec: the observer over the
+last 10 steps with the disturbance torque at ridge 1e-3 (the candidate every fold of the
+leave-one-episode-out check chose on its training episodes, ``docs/results.md``)."""
+
 HISTORY_STEPS = max(c.steps for c in HISTORY_CANDIDATES)
 """Steps of history the candidates use at most."""
 
@@ -602,6 +607,11 @@ class ImpedanceAdapter(JointVelocityAdapter):
         self.history_config = history
         self._fk = fk or model._fk or ForwardKinematics()
         model._fk = self._fk
+
+    @property
+    def history_steps(self) -> int:
+        """Return the previous steps P the history settings use (0: none)."""
+        return self.history_config.steps
 
     def with_history(self, history: HistoryConfig) -> 'ImpedanceAdapter':
         """Return the same fitted model (shared, not copied) with other history settings."""

@@ -6,7 +6,7 @@ from typing import Callable, Mapping, Optional, Tuple
 
 from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
 from ctrl_world_ros.robot.adapters.blend import BlendAdapter
-from ctrl_world_ros.robot.adapters.impedance import ImpedanceAdapter
+from ctrl_world_ros.robot.adapters.impedance import ImpedanceAdapter, OBSERVER_HISTORY
 from ctrl_world_ros.robot.adapters.mlp import MLPAdapter
 from ctrl_world_ros.robot.adapters.naive import NaiveAdapter
 from ctrl_world_ros.robot.adapters.official import OfficialAdapter
@@ -29,8 +29,14 @@ def _load_blend(path: str) -> BlendAdapter:
     return BlendAdapter(_load_shipped('impedance'), OfficialAdapter.from_path(path))
 
 
+def _load_impedance_history(path: str) -> ImpedanceAdapter:
+    """Load the impedance adapter at ``path`` with :data:`OBSERVER_HISTORY` settings."""
+    return ImpedanceAdapter.load(path).with_history(OBSERVER_HISTORY)
+
+
 _LOADERS: Mapping[str, Callable[[str], JointVelocityAdapter]] = {
     'impedance': ImpedanceAdapter.load,
+    'impedance_history': _load_impedance_history,
     'tracking': TrackingAdapter.load,
     'mlp': MLPAdapter.load,
     'official': OfficialAdapter.from_path,
@@ -38,8 +44,8 @@ _LOADERS: Mapping[str, Callable[[str], JointVelocityAdapter]] = {
     'blend': _load_blend,
 }
 
-ADAPTER_NAMES: Tuple[str, ...] = ('naive', 'impedance', 'tracking', 'mlp', 'official', 'blend',
-                                  'reference')
+ADAPTER_NAMES: Tuple[str, ...] = ('naive', 'impedance', 'impedance_history', 'tracking', 'mlp',
+                                  'official', 'blend', 'reference')
 """Every adapter kind ``load_adapter`` knows."""
 
 
@@ -86,9 +92,14 @@ def load_adapter(spec: str) -> JointVelocityAdapter:
 
     ``spec`` is ``naive``, ``reference[:PATH]`` (the reference tracking model, the
     simulator's arm; PATH a tracking calibration JSON), ``impedance[:PATH]``,
-    ``tracking[:PATH]``, ``mlp[:PATH]``,
-    ``official:PATH`` or ``blend:PATH``; ``impedance``, ``tracking`` and ``mlp`` without
-    a path load the parameters shipped in the package (fit on the DROID samples);
+    ``impedance_history[:PATH]`` (that impedance model given the last 10 steps before
+    each chunk: the state observer and disturbance-torque estimate of
+    :data:`~ctrl_world_ros.robot.adapters.impedance.OBSERVER_HISTORY`, whatever
+    history settings the file holds; callers that pass no history get plain
+    ``impedance``), ``tracking[:PATH]``, ``mlp[:PATH]``,
+    ``official:PATH`` or ``blend:PATH``; ``impedance``, ``impedance_history``,
+    ``tracking`` and ``mlp`` without a path load the parameters shipped in the package
+    (fit on the DROID samples);
     ``blend:PATH`` mixes the shipped impedance adapter with the official weights at
     PATH (``model2_15_9.pth``; :mod:`ctrl_world_ros.robot.adapters.blend`).
 
@@ -106,6 +117,8 @@ def load_adapter(spec: str) -> JointVelocityAdapter:
         return NaiveAdapter()
     if name == 'reference':
         return ReferenceAdapter(path)  # None: the shipped calibration (the simulator's arm)
+    if name == 'impedance_history' and path is None:
+        return _load_shipped('impedance').with_history(OBSERVER_HISTORY)
     if path is None:
         if name not in SHIPPED_FILES:
             raise ValueError(f'the {name} adapter needs a file: {name}:PATH, PATH the '

@@ -7,11 +7,12 @@ import pytest
 import torch
 
 from ctrl_world_ros.data.droid_annotation import DroidEpisode, load_droid_episodes
-from ctrl_world_ros.robot.adapters import (load_adapter, MLPAdapter, NaiveAdapter,
-                                           OfficialAdapter, shipped_adapter_names,
-                                           TrackingAdapter)
+from ctrl_world_ros.robot.adapters import (ImpedanceAdapter, load_adapter, MLPAdapter,
+                                           NaiveAdapter, OfficialAdapter,
+                                           shipped_adapter_names, TrackingAdapter)
 from ctrl_world_ros.robot.adapters.chunks import extract_chunks, holdout_split
 from ctrl_world_ros.robot.adapters.evaluation import evaluate_adapters, joint_mae
+from ctrl_world_ros.robot.adapters.impedance import OBSERVER_HISTORY
 from ctrl_world_ros.robot.adapters.mlp import (JointDeltaMLP, MLPConfig, MLPTrainConfig,
                                                train_mlp)
 from ctrl_world_ros.robot.adapters.tracking import (fit_tracking, TrackingConfig,
@@ -111,6 +112,24 @@ def test_registry_names_and_errors():
         load_adapter('naive:/x')
     with pytest.raises(FileNotFoundError):
         load_adapter('mlp:/nonexistent/file.safetensors')
+
+
+def test_the_impedance_history_spec_names_the_observer_settings(tmp_path):
+    adapter = load_adapter('impedance_history')
+    plain = load_adapter('impedance')
+    assert isinstance(adapter, ImpedanceAdapter) and adapter.history_config == OBSERVER_HISTORY
+    assert adapter.history_steps == 10 and plain.history_steps == 0
+    q0, v = _random_inputs(1, 15)
+    np.testing.assert_array_equal(adapter.predict(q0[0], v[0]), plain.predict(q0[0], v[0]))
+    from_file = load_adapter(f'impedance_history:{plain.save(tmp_path / "i.json")}')
+    assert from_file.history_config == OBSERVER_HISTORY
+    for spec, error, message in (
+            ('impedance_histroy', ValueError, "did you mean 'impedance_history'"),
+            ('impedance_history:', ValueError, 'empty path'),
+            ('impedance_history:/nonexistent/file.json', FileNotFoundError, 'no impedance'),
+            (f'impedance_history:{tmp_path / "i.json"}x', FileNotFoundError, 'no impedance')):
+        with pytest.raises(error, match=message):
+            load_adapter(spec)
 
 
 def test_shipped_files_are_small():
