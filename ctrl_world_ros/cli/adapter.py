@@ -7,7 +7,9 @@ fitted kinds named without a file are refit on each fold's other episodes, and s
 the impedance part of ``blend:PATH``, which is also scored at every blend weight with
 the weight chosen fold by fold on the other folds; ``--refit NAME=PATH`` also refits
 the recipe of an impedance file; ``--out DIR`` also writes one JSON file per fold and
-the summary). ``ctrl-world adapter fit
+the summary); ``--closed-loop`` rolls each adapter over whole episodes instead, chunk
+after chunk from the first joints, its own predictions fed back as the next chunk's
+start and history, as the imagination engine runs it. ``ctrl-world adapter fit
 --kind {impedance,tracking,mlp} --episodes FILE... --out PATH`` fits one and saves it.
 """
 
@@ -21,7 +23,7 @@ from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
 from ctrl_world_ros.robot.adapters.crossval import (blend_fitter, cross_validate,
                                                     history_fitter, recipe_fitter,
                                                     refit_fitters, RefitBudget)
-from ctrl_world_ros.robot.adapters.evaluation import evaluate_adapters
+from ctrl_world_ros.robot.adapters.evaluation import evaluate_adapters, evaluate_closed_loop
 from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, HISTORY_STEPS,
                                                      ImpedanceAdapter, ImpedanceConfig,
                                                      ImpedanceFitConfig)
@@ -75,7 +77,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                           help='with --cross-validate: also score, as NAME, the impedance '
                                'refit of each fold with the history settings chosen on the '
                                'training episodes of the fold (needs --history-steps >= '
-                               f'{HISTORY_STEPS})')
+                               f'{HISTORY_STEPS}, or --closed-loop)')
+    evaluate.add_argument('--closed-loop', action='store_true',
+                          help='roll each adapter over each whole episode as the imagination '
+                               'engine does: back-to-back 15-step chunks from the first '
+                               'joints, each starting at the last predicted joints and given '
+                               "the adapter's own previous commands and predictions as its "
+                               'history; scores the joint error over the episode (per chunk) '
+                               'and at its end (no --history-steps, no --nested)')
     evaluate.add_argument('--out', default=None, metavar='DIR',
                           help='with --cross-validate: also write fold_KK.json per fold and '
                                'summary.json to DIR')
@@ -166,6 +175,12 @@ def run_eval(args: argparse.Namespace) -> int:
             raise ValueError('--history-select needs --cross-validate')
         adapters = _named_adapters(specs)
         episodes = load_droid_episodes(args.episodes)
+        if args.closed_loop:
+            if args.history_steps:
+                raise ValueError('--closed-loop gives each adapter its own predictions as '
+                                 'history: no --history-steps')
+            print(json.dumps(evaluate_closed_loop(episodes, adapters)))
+            return 0
         print(json.dumps(evaluate_adapters(episodes, adapters,
                                            history_steps=args.history_steps)))
         return 0
@@ -209,13 +224,13 @@ def _run_cross_validation(args: argparse.Namespace, specs) -> int:
         name = args.history_select
         if name in fitters or name in fixed:
             raise ValueError(f'--history-select name {name!r} is already an adapter of this run')
-        if args.history_steps < HISTORY_STEPS:
+        if args.history_steps < HISTORY_STEPS and not args.closed_loop:
             raise ValueError(f'--history-select needs --history-steps >= {HISTORY_STEPS}, got '
                              f'{args.history_steps}')
         fitters[name] = history_fitter(refit_fitters(['impedance'], budget)['impedance'])
     report = cross_validate(episodes, fixed, fitters, on_fold=write_fold,
                             nested=list(blends) if args.nested else (),
-                            history_steps=args.history_steps)
+                            history_steps=args.history_steps, closed_loop=args.closed_loop)
     if out is not None:
         (out / 'summary.json').write_text(json.dumps(report, indent=1) + '\n',
                                           encoding='utf-8')

@@ -232,3 +232,38 @@ def test_cross_validation_chooses_history_settings(tmp_path):
     result = ctrl_world('adapter', 'eval', '--episodes', *episodes, '--adapter', 'naive',
                         '--history-select', 'h')
     assert result.returncode != 0 and '--history-select needs --cross-validate' in result.stderr
+
+
+def test_closed_loop_rolls_each_adapter_over_whole_episodes(tmp_path):
+    episodes = [str(_write_annotation(tmp_path / f'{k}.json', k, steps=50)) for k in range(3)]
+    result = ctrl_world('adapter', 'eval', '--closed-loop', '--episodes', *episodes,
+                        '--adapter', 'naive', '--adapter', 'impedance', '--adapter',
+                        'impedance_history')
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report['closed_loop'] and len(report['episodes']) == 3
+    for row in report['episodes']:
+        assert row['chunks'] == 3
+        for scores in row['adapters'].values():
+            assert len(scores['chunk_joint_mae_rad']) == 3
+            assert scores['joint_mae_rad'] == pytest.approx(np.mean(
+                scores['chunk_joint_mae_rad']))
+    assert set(report['mean']['impedance']) == {
+        'joint_mae_rad', 'ee_position_mae_m', 'final_joint_error_rad', 'final_ee_error_m'}
+    out = tmp_path / 'cv'
+    result = ctrl_world('adapter', 'eval', '--cross-validate', '--closed-loop', '--episodes',
+                        *episodes, '--adapter', 'impedance', '--history-select', 'observer',
+                        '--max-iterations', '2', '--out', str(out))
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report['closed_loop'] and report['chunks'] == 9
+    assert set(report['mean']) == {'impedance', 'observer'}
+    assert report['mean']['observer']['final_joint_error_rad'] == pytest.approx(np.mean(
+        [fold['adapters']['observer']['final_joint_error_rad'] for fold in report['folds']]))
+    assert json.loads((out / 'summary.json').read_text()) == report
+    for args, message in ((['--history-steps', '10'], 'no --history-steps'),
+                          (['--cross-validate', '--history-steps', '10'], 'no history_steps')):
+        result = ctrl_world('adapter', 'eval', '--closed-loop', '--episodes', *episodes,
+                            '--adapter', 'naive', *args)
+        assert result.returncode != 0 and message in result.stderr, (args, result.stderr)
+        assert 'Traceback' not in result.stderr

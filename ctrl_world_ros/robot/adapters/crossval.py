@@ -14,7 +14,11 @@ summary gives the nested weight selection (each fold's weight chosen on the othe
 With ``history_steps`` > 0 every adapter is also given up to that many steps of what
 came before each chunk in its episode (the same chunks; adapters that do not use a
 history score as without it); :func:`history_fitter` refits an impedance adapter and
-chooses its history settings on the fold's training episodes.
+chooses its history settings on the fold's training episodes. With ``closed_loop``
+every adapter is instead rolled over the held-out episode chunk after chunk, its own
+predictions fed back as the next chunk's q0 and history
+(:func:`~ctrl_world_ros.robot.adapters.evaluation.score_closed_loop`); a fold's
+``chunks`` are then its back-to-back chunks.
 """
 
 from dataclasses import asdict, dataclass, fields, replace
@@ -27,7 +31,8 @@ from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter, RecordedEpi
 from ctrl_world_ros.robot.adapters.blend import (BlendAdapter, BlendConfig,
                                                  nested_weight_selection, WEIGHT_GRID)
 from ctrl_world_ros.robot.adapters.chunks import extract_chunks
-from ctrl_world_ros.robot.adapters.evaluation import score_adapter
+from ctrl_world_ros.robot.adapters.evaluation import (closed_loop_chunks, CLOSED_LOOP_METRICS,
+                                                      score_adapter, score_closed_loop)
 from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, gripper_chunks,
                                                      HISTORY_CANDIDATES, HistoryConfig,
                                                      ImpedanceAdapter, ImpedanceConfig,
@@ -51,7 +56,8 @@ def cross_validate(episodes: Sequence[RecordedEpisode],
                    fitters: Mapping[str, Fitter],
                    on_fold: Optional[FoldCallback] = None,
                    fk: Optional[ForwardKinematics] = None,
-                   nested: Sequence[str] = (), history_steps: int = 0) -> Dict[str, object]:
+                   nested: Sequence[str] = (), history_steps: int = 0,
+                   closed_loop: bool = False) -> Dict[str, object]:
     """Run leave-one-episode-out cross-validation (module doc).
 
     Args:
@@ -67,6 +73,11 @@ def cross_validate(episodes: Sequence[RecordedEpisode],
             score at that weight is ``nested`` in its scores.
         history_steps: give every adapter up to this many steps of what came before
             each held-out chunk (0: none, the adapters see q0 and the commands only).
+        closed_loop: score each adapter rolled closed loop over the held-out episode
+            (module doc; then ``history_steps`` must be 0 and ``nested`` empty, and
+            the blends get no ``weight_errors``); the scores are
+            :class:`~ctrl_world_ros.robot.adapters.evaluation.ClosedLoopScore` fields
+            and the summary's ``mean`` and ``pooled`` cover its scalar metrics.
 
     Returns:
         ``{'folds': [fold report, ...], 'mean': {name: {'joint_mae_rad',
@@ -96,6 +107,9 @@ def cross_validate(episodes: Sequence[RecordedEpisode],
     unknown = [name for name in nested if name not in fitters]
     if unknown:
         raise ValueError(f'nested weight selection needs blend fitters, got {unknown}')
+    if closed_loop and (history_steps or nested):
+        raise ValueError('a closed-loop check feeds each adapter its own predictions as '
+                         'history: it takes no history_steps and no nested selection')
     if nested and len(episodes) < 3:
         raise ValueError(f'a nested selection needs >= 3 episodes, got {len(episodes)}')
     fk = fk or ForwardKinematics()
@@ -132,11 +146,12 @@ def cross_validate(episodes: Sequence[RecordedEpisode],
         cache: Dict[str, object] = {}
         adapters += [(name, fit(train, cache), True) for name, fit in fitters.items()]
         for name, adapter, refit in adapters:
-            scores[name] = {**asdict(score_adapter(adapter, chunks, fk, [held], history_steps)),
-                            'refit': refit}
+            score = (score_closed_loop(adapter, held, fk) if closed_loop else
+                     score_adapter(adapter, chunks, fk, [held], history_steps))
+            scores[name] = {**asdict(score), 'refit': refit}
             if isinstance(getattr(adapter, 'history_config', None), HistoryConfig):
                 scores[name]['history'] = asdict(adapter.history_config)
-            if isinstance(adapter, BlendAdapter):
+            if isinstance(adapter, BlendAdapter) and not closed_loop:
                 scores[name]['weight_errors'] = list(adapter.weight_errors(chunks))
             if name in nested:
                 inner = inner_errors(name, index)
@@ -151,14 +166,17 @@ def cross_validate(episodes: Sequence[RecordedEpisode],
             'fold': index,
             'held_out': {'episode_id': str(held.episode_id), 'path': str(held.path)},
             'train_episodes': [str(e.episode_id) for e in train],
-            'chunks': len(chunks),
+            'chunks': closed_loop_chunks(held) if closed_loop else len(chunks),
             'adapters': scores,
             'gripper_mae': gripper,
         }
         folds.append(fold)
         if on_fold is not None:
             on_fold(fold)
-    return summarise(folds)
+    report = summarise(folds)
+    if closed_loop:
+        report['closed_loop'] = True
+    return report
 
 
 def summarise(folds: Sequence[dict]) -> Dict[str, object]:
@@ -177,7 +195,8 @@ def summarise(folds: Sequence[dict]) -> Dict[str, object]:
     mean, pooled = {}, {}
     for name in names:
         mean[name], pooled[name] = {}, {}
-        for metric in ('joint_mae_rad', 'ee_position_mae_m'):
+        for metric in [m for m in CLOSED_LOOP_METRICS
+                       if all(m in fold['adapters'][name] for fold in folds)]:
             values = np.array([fold['adapters'][name][metric] for fold in folds])
             mean[name][metric] = float(values.mean())
             pooled[name][metric] = float((values * weights).sum() / weights.sum())

@@ -1,5 +1,6 @@
 """Tests of adapter histories: validation, chunk histories and the impedance observer."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -9,11 +10,14 @@ import torch
 from ctrl_world_ros.data.droid_annotation import DroidEpisode
 from ctrl_world_ros.robot.actions import normalize_joint_velocity
 from ctrl_world_ros.robot.adapters import ImpedanceAdapter, NaiveAdapter
-from ctrl_world_ros.robot.adapters.base import AdapterHistory
+from ctrl_world_ros.robot.adapters.base import AdapterHistory, HistoryBuffer
 from ctrl_world_ros.robot.adapters.chunks import chunk_histories, extract_chunks
-from ctrl_world_ros.robot.adapters.evaluation import joint_mae, predict_chunks
+from ctrl_world_ros.robot.adapters.evaluation import (closed_loop_chunks, joint_mae,
+                                                      predict_chunks, roll_closed_loop,
+                                                      score_closed_loop)
 from ctrl_world_ros.robot.adapters.impedance import (HistoryConfig, ImpedanceConfig,
-                                                     ImpedanceModel, select_history)
+                                                     ImpedanceModel, OBSERVER_HISTORY,
+                                                     select_history)
 
 READY = np.array([0.0, -0.6, 0.0, -2.4, 0.0, 1.9, 0.0])
 TORQUE = np.array([0.6, -0.8, 0.5, 0.7, -0.4, 0.6, -0.5])
@@ -200,3 +204,61 @@ def test_history_settings_are_checked_and_saved(tmp_path):
     np.testing.assert_array_equal(copy.predict(q0, v, history), adapter.predict(q0, v, history))
     with pytest.raises(ValueError, match='must be a HistoryConfig'):
         ImpedanceAdapter(adapter.model, history={'steps': 1})
+
+
+def test_the_history_buffer_keeps_the_last_steps_and_starts_empty():
+    buffer = HistoryBuffer(4)
+    with pytest.raises(ValueError, match='reset the history buffer'):
+        buffer.record(np.zeros((2, 7)), np.zeros((2, 7)))
+    buffer.reset(READY)
+    assert buffer.history() is None  # no step yet: the adapter predicts without one
+    v = np.arange(21.).reshape(3, 7)
+    q = READY + np.arange(1., 4.)[:, None]
+    buffer.record(v, q)
+    short = buffer.history()
+    assert short.steps == 3  # fewer than 4 steps so far
+    np.testing.assert_array_equal(short.positions, np.concatenate([READY[None], q]))
+    buffer.record(v + 100, q + 100)
+    full = buffer.history()
+    assert full.steps == 4
+    np.testing.assert_array_equal(full.velocities, np.concatenate([v[2:], v + 100]))
+    np.testing.assert_array_equal(full.positions, np.concatenate([q[1:], q + 100]))
+    buffer.reset(READY)
+    assert buffer.history() is None
+    none = HistoryBuffer(0)
+    none.reset(READY)
+    none.record(v, q)
+    assert none.history() is None
+    with pytest.raises(ValueError, match='one shape'):
+        buffer.record(v, q[:2])
+    for steps in (-1, True, 2.0):
+        with pytest.raises(ValueError, match='int >= 0'):
+            HistoryBuffer(steps)
+
+
+def test_the_closed_loop_feeds_back_the_adapters_own_predictions():
+    episode = _episode(4, TORQUE, steps=50)  # 3 back-to-back chunks
+    adapter = _adapter(OBSERVER_HISTORY)
+    assert adapter.history_steps == 10 and NaiveAdapter().history_steps == 0
+    rolled = roll_closed_loop(adapter, episode)
+    assert rolled.shape == (45, 7) and closed_loop_chunks(episode) == 3
+    q, v = episode.joint_position, episode.joint_velocity
+    np.testing.assert_array_equal(rolled[:15], adapter.predict(q[0], v[:15]))  # no history
+    own = np.concatenate([q[:1], rolled])
+    second = adapter.predict(rolled[14], v[15:30], AdapterHistory(v[5:15], own[5:16]))
+    np.testing.assert_array_equal(rolled[15:30], second)
+    assert not np.allclose(second, adapter.predict(rolled[14], v[15:30]))
+    third = adapter.predict(rolled[29], v[30:45], AdapterHistory(v[20:30], own[20:31]))
+    np.testing.assert_array_equal(rolled[30:], third)
+    score = score_closed_loop(adapter, episode)
+    error = np.abs(rolled - q[1:46])
+    assert score.joint_mae_rad == pytest.approx(error.mean())
+    assert score.final_joint_error_rad == pytest.approx(error[-1].mean())
+    assert score.chunk_joint_mae_rad == pytest.approx(error.reshape(3, -1).mean(axis=1))
+    # without a history the chunks just start where the last one ended (small
+    # commands: the naive integration stays inside the joint limits)
+    slow = replace(episode, joint_velocity=0.1 * v)
+    naive = roll_closed_loop(NaiveAdapter(), slow)
+    np.testing.assert_allclose(naive, NaiveAdapter().predict(q[0], 0.1 * v[:45]), atol=1e-12)
+    with pytest.raises(ValueError, match='too short'):
+        roll_closed_loop(adapter, _episode(5, steps=15))
