@@ -81,9 +81,11 @@ world_model_node:
     # images of the control steps between predicted 5 Hz frames: 'hold' or 'interpolate'
     frame_fill: hold
     # joint-velocity -> joint-position adapter: 'impedance' (fitted physical model of the
-    # arm under DROID's impedance control), 'tracking' (fitted lag model), 'naive' (DROID
-    # target integration), 'mlp', 'impedance:PATH', 'tracking:PATH', 'mlp:PATH' or
-    # 'official:PATH' (the official Ctrl-World adapter weights)
+    # arm under DROID's impedance control), 'impedance_history' (that model also given the
+    # last 10 commands the node ran and the joints it reported), 'tracking' (fitted lag
+    # model), 'naive' (DROID target integration), 'mlp', 'impedance:PATH',
+    # 'impedance_history:PATH', 'tracking:PATH', 'mlp:PATH' or 'official:PATH' (the
+    # official Ctrl-World adapter weights)
     adapter: impedance
     # random seed; episode k (1, 2, ...) uses seed + k - 1
     seed: 0

@@ -249,9 +249,11 @@ class WorldModelNodeConfig(RobotNodeConfig):
         "'interpolate'")
     adapter: str = param(
         'impedance', "joint-velocity -> joint-position adapter: 'impedance' (fitted physical "
-        "model of the arm under DROID's impedance control), 'tracking' (fitted lag model), "
-        "'naive' (DROID target integration), 'mlp', 'impedance:PATH', 'tracking:PATH', "
-        "'mlp:PATH' or 'official:PATH' (the official Ctrl-World adapter weights)")
+        "model of the arm under DROID's impedance control), 'impedance_history' (that model "
+        'also given the last 10 commands the node ran and the joints it reported), '
+        "'tracking' (fitted lag model), 'naive' (DROID target integration), 'mlp', "
+        "'impedance:PATH', 'impedance_history:PATH', 'tracking:PATH', 'mlp:PATH' or "
+        "'official:PATH' (the official Ctrl-World adapter weights)")
     seed: int = param(0, 'random seed; episode k (1, 2, ...) uses seed + k - 1')
     sampler_step_delay_s: float = param(
         0.0, 'test / debug aid: wall-clock wait, s, before every sampler step, making a '

@@ -6,7 +6,9 @@ impedance control), ``tracking`` (a fitted ARX model of the arm's lag), ``mlp`` 
 learned network), ``official`` (the public Ctrl-World weights) and ``blend`` (the
 weighted mean of ``impedance`` and ``official``, the lowest leave-one-episode-out
 error).
-:func:`load_adapter` builds one from a ``NAME`` or ``NAME:PATH`` spec.
+:func:`load_adapter` builds one from a ``NAME`` or ``NAME:PATH`` spec
+(``impedance_history``: the impedance model that also uses the last 10 commands and
+joints before each chunk, which the imagination engine passes it).
 """
 
 from ctrl_world_ros.robot.adapters.base import CHUNK_STEPS, JointVelocityAdapter
