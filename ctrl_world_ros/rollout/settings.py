@@ -81,7 +81,8 @@ class ImaginationSettings:
         guidance: classifier-free guidance weight, >= 1 (0 = the preset's).
         history_mode: 'stride' or 'pose'.
         frame_fill: 'hold' or 'interpolate'.
-        adapter: joint-velocity -> joint-position adapter spec.
+        adapter: joint-velocity -> joint-position adapter spec (default
+            'impedance_history': the impedance model given the last commands and joints).
         seed: random seed (of the rollout, and of random weights).
         robot_model: 'fr3' or 'panda'.
         joint_prefix: joint and link name prefix ('auto' = '<robot_model>_').
@@ -100,7 +101,7 @@ class ImaginationSettings:
     guidance: float = 0.0
     history_mode: str = 'stride'
     frame_fill: str = 'hold'
-    adapter: str = 'impedance'
+    adapter: str = 'impedance_history'
     seed: int = 0
     robot_model: str = 'fr3'
     joint_prefix: str = AUTO_PREFIX

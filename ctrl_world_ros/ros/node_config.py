@@ -248,9 +248,11 @@ class WorldModelNodeConfig(RobotNodeConfig):
         'hold', "images of the control steps between predicted 5 Hz frames: 'hold' or "
         "'interpolate'")
     adapter: str = param(
-        'impedance', "joint-velocity -> joint-position adapter: 'impedance' (fitted physical "
-        "model of the arm under DROID's impedance control), 'impedance_history' (that model "
-        'also given the last 10 commands the node ran and the joints it reported), '
+        'impedance_history', "joint-velocity -> joint-position adapter: 'impedance_history' "
+        "(the default: the fitted physical model of the arm under DROID's impedance control "
+        'given the last 10 commands the node ran and the joints it reported, fewer before 10 '
+        "have run, none in an episode's first chunk), 'impedance' (that model without the "
+        'history), '
         "'tracking' (fitted lag model), 'naive' (DROID target integration), 'mlp', "
         "'impedance:PATH', 'impedance_history:PATH', 'tracking:PATH', 'mlp:PATH' or "
         "'official:PATH' (the official Ctrl-World adapter weights)")

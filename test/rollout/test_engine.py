@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -11,6 +13,9 @@ from ctrl_world_ros.robot.kinematics import ForwardKinematics
 from ctrl_world_ros.rollout.engine import ImaginationConfig, ImaginationEngine
 from ctrl_world_ros.rollout.history import HistoryConfig
 from ctrl_world_ros.rollout.initial_observation import InitialObservation
+from ctrl_world_ros.rollout.session import build_engine
+from ctrl_world_ros.rollout.settings import ImaginationSettings
+from ctrl_world_ros.ros.node_config import WorldModelNodeConfig
 
 
 @pytest.fixture(scope='module')
@@ -149,6 +154,25 @@ def test_the_engine_gives_a_history_adapter_its_last_commands_and_reported_joint
                                   plain.predict(DROID_RESET_POSE, commands[1]))
     engine.step_joints(again.joint_position[:3], np.zeros(3))  # joints without commands
     assert engine.adapter_history is None
+
+
+def test_the_default_adapter_is_the_impedance_model_with_its_history(model):
+    # The nodes' default (and the settings'): impedance given the last 10 steps.
+    settings = WorldModelNodeConfig().imagination()
+    assert settings.adapter == ImaginationSettings().adapter == 'impedance_history'
+    engine = build_engine(dataclasses.replace(settings, steps=1), model)
+    plain = load_adapter('impedance')
+    engine.reset(_observation())
+    assert engine.adapter_history is None
+    rng = np.random.default_rng(2)
+    commands = rng.uniform(-0.4, 0.4, (2, 15, 7))
+    first = engine.step(commands[0], np.zeros(15))  # the first chunk: plain impedance
+    np.testing.assert_array_equal(first.joint_position,
+                                  plain.predict(DROID_RESET_POSE, commands[0]))
+    assert len(engine.adapter_history.velocities) == 10
+    second = engine.step(commands[1], np.zeros(15))
+    q0 = first.joint_position[-1]
+    assert np.abs(second.joint_position - plain.predict(q0, commands[1])).max() > 1e-4
 
 
 def test_an_adapter_without_history_gets_none(model, kinematics):

@@ -31,7 +31,6 @@ from ctrl_world_ros.bag.episode_writer import EpisodeWriter
 from ctrl_world_ros.bag.recovery import is_complete
 from ctrl_world_ros.model.checkpoint import save_checkpoint
 from ctrl_world_ros.model.world_model import CtrlWorldModel
-from ctrl_world_ros.robot.adapters import shipped_adapter_names
 from ctrl_world_ros.robot.description import (
     DROID_RESET_POSE, GRIPPER_FINGER_TRAVEL, RobotDescription)
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
@@ -586,10 +585,10 @@ def test_params_files_zed_preset_pacing_episode_limit_and_sigterm(ros_env, tmp_p
     _write_start_episode(start, joints, colours=((200, 0, 0), (0, 200, 0), (0, 0, 200)))
     record = tmp_path / 'recordings'
     checkpoint = save_checkpoint(CtrlWorldModel.from_config('tiny'), tmp_path / 'checkpoint')
-    # The shipped default adapter when it is there (it is fitted on DROID data).
-    adapter = 'tracking' if 'tracking' in shipped_adapter_names() else 'naive'
+    # The default adapter (impedance_history, from the params file): the second chunk is
+    # given the first one's commands and joints.
     node = NodeProcess(ros_env, tmp_path / 'node.log', {
-        'model': str(checkpoint), 'steps': 1, 'torch_threads': 1, 'adapter': adapter,
+        'model': str(checkpoint), 'steps': 1, 'torch_threads': 1,
         'output_height': 32, 'output_width': 48,
         'realtime_pacing': True, 'max_episode_steps': 20, 'record_folder': str(record),
         'initial_observation': str(start)}, params_files=(NODE_YAML, ZED_YAML),
@@ -635,6 +634,7 @@ def test_params_files_zed_preset_pacing_episode_limit_and_sigterm(ros_env, tmp_p
         assert reader.metadata.instruction == 'from the bag'
         assert reader.metadata.checkpoint_hash.startswith('sha256:')
         assert reader.metadata.extra['random_weights'] == 'false'
+        assert reader.metadata.extra['adapter'] == 'impedance_history'
     assert 'UNTRAINED' not in node.log()
 
 
