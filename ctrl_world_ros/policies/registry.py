@@ -6,7 +6,7 @@ Specs:
 - ``joints:Q1,...,Q7[@STEPS]``: moves the arm linearly in joint space to the given joint
   positions (rad) over STEPS control steps (default 45 = 3 s), then holds;
 - ``scripted:NAME``: a scripted image-based policy (``policies/scripted.py``);
-- ``bc:FOLDER``: a behaviour-cloning policy saved by ``policies/bc.py`` (``save_bc``);
+- ``bc:FOLDER``: a behaviour-cloning policy saved by ``policies/bc/`` (``save_bc``);
 - ``openpi:HOST:PORT``: an openpi policy server over its websocket protocol
   (``policies/openpi_client.py``), e.g. ``openpi:127.0.0.1:8000``.
 """
