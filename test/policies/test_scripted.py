@@ -16,8 +16,8 @@ from ctrl_world_ros.policies.motion import (
     ArmKinematics, down_rotation, MotionConfig, MotionController, yaw_of)
 from ctrl_world_ros.policies.perception import Perception
 from ctrl_world_ros.policies.registry import make_policy
-from ctrl_world_ros.policies.scripted import (
-    make_scripted_policy, SCRIPTED_POLICIES, ScriptedPickPolicy, ScriptedPolicyConfig)
+from ctrl_world_ros.policies.scripted import make_scripted_policy, ScriptedPickPolicy
+from ctrl_world_ros.policies.scripted_config import SCRIPTED_POLICIES, ScriptedPolicyConfig
 from ctrl_world_ros.robot.description import DROID_RESET_POSE
 from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
 
