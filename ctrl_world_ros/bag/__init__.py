@@ -8,8 +8,7 @@ from ctrl_world_ros.bag.bag_directory import write_bag_directory
 from ctrl_world_ros.bag.episode_metadata import EpisodeMetadata, OUTCOMES
 from ctrl_world_ros.bag.episode_reader import (
     DecodedMessage, EpisodeReader, ImageSeries, JointStateSeries, RawMessage, TopicInfo)
-from ctrl_world_ros.bag.episode_writer import (
-    EpisodeSummary, EpisodeWriter, install_signal_finaliser, SignalFinaliser)
+from ctrl_world_ros.bag.episode_writer import EpisodeSummary, EpisodeWriter
 from ctrl_world_ros.bag.errors import (
     BagError, EpisodeClosedError, IncompleteEpisodeError, InvalidTypeNameError,
     MessageDefinitionNotFoundError, NotAnEpisodeError, RecoveryError, TopicError)
@@ -18,6 +17,7 @@ from ctrl_world_ros.bag.msg_definitions import (
 from ctrl_world_ros.bag.qos import qos_preset, QosProfile
 from ctrl_world_ros.bag.recovery import is_complete, recover_episode, RecoveryReport
 from ctrl_world_ros.bag.rewrite import set_episode_outcome
+from ctrl_world_ros.bag.signal_finaliser import install_signal_finaliser, SignalFinaliser
 
 __all__ = [
     'BagError', 'DecodedMessage', 'EpisodeClosedError', 'EpisodeMetadata', 'EpisodeReader',

@@ -12,22 +12,21 @@ Crash safety: ``flush_chunk()`` ends the current chunk and pushes it to the file
 after every 1-s chunk of control steps); a killed process loses at most the chunk in
 progress (``ctrl_world_ros.bag.recovery.recover_episode`` rebuilds the file).
 SIGINT/SIGTERM: call ``close()`` in the process's shutdown path (the ROS node does, in
-its ``finally``), or ``install_signal_finaliser(writer)`` in a plain-Python recorder.
+its ``finally``), or ``install_signal_finaliser(writer)``
+(:mod:`ctrl_world_ros.bag.signal_finaliser`) in a plain-Python recorder. Each topic's
+channel and message encoding: :mod:`ctrl_world_ros.bag.writer_channel`.
 """
 
 from dataclasses import dataclass
 import os
 from pathlib import Path
-import signal
 import threading
-from typing import Any, Callable, Dict, Iterable, Mapping, Optional, Tuple, Union
+from typing import Any, Dict, Iterable, Mapping, Optional, Tuple, TYPE_CHECKING, Union
 
 from mcap.writer import CompressionType, LIBRARY_IDENTIFIER, Writer
-from mcap_ros2._dynamic import serialize_dynamic
 import numpy as np
 
 import ctrl_world_ros
-from ctrl_world_ros.bag.cdr import CdrLayoutError, CdrSizer
 from ctrl_world_ros.bag.episode_metadata import (
     EPISODE_METADATA_NAME, EpisodeMetadata, utc_now_iso)
 from ctrl_world_ros.bag.errors import EpisodeClosedError, TopicError
@@ -39,6 +38,10 @@ from ctrl_world_ros.bag.rosbag2_metadata import (
     bag_metadata, ROSBAG2_METADATA_NAME, SERIALIZATION_FORMAT, serialize_bag_metadata,
     SERIALIZED_METADATA_KEY, TopicSummary)
 from ctrl_world_ros.bag.topics import default_topics
+from ctrl_world_ros.bag.writer_channel import WriterChannel
+
+if TYPE_CHECKING:  # the finaliser's module imports this one
+    from ctrl_world_ros.bag.signal_finaliser import SignalFinaliser
 
 PROFILE = 'ros2'
 QOS_METADATA_KEY = 'offered_qos_profiles'
@@ -47,7 +50,6 @@ DEFAULT_CHUNK_SIZE = 64 * 1024 * 1024
 COMPRESSIONS = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
                 'none': CompressionType.NONE}
 RESERVED_METADATA_NAMES = (ROSBAG2_METADATA_NAME, EPISODE_METADATA_NAME)
-_CDR_HEADERS = (b'\x00\x00', b'\x00\x01')
 
 
 def library_identifier() -> str:
@@ -77,36 +79,6 @@ class EpisodeSummary:
     end_time_ns: int
     chunk_count: int
     metadata: EpisodeMetadata
-
-
-@dataclass
-class _Topic:
-    name: str
-    msg_type: str
-    channel_id: int
-    schema_text: str
-    profiles: Tuple[QosProfile, ...]
-    type_hash: str
-    canonicalise: bool = True
-    count: int = 0
-    sequence: int = 0
-    encoder: Optional[Callable[[Any], bytes]] = None
-    sizer: Optional[CdrSizer] = None
-
-
-def _coerce(value: Any) -> Any:
-    """Make a dict message encodable: numpy arrays to bytes (uint8) or lists."""
-    if isinstance(value, dict):
-        return {key: _coerce(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_coerce(item) for item in value]
-    if isinstance(value, np.ndarray):
-        if value.dtype == np.uint8:
-            return np.ascontiguousarray(value).tobytes()
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 class EpisodeWriter:
@@ -152,7 +124,7 @@ class EpisodeWriter:
         self._lock = threading.Lock()
         self._main_busy = False
         self._pending: Optional[Tuple['SignalFinaliser', int]] = None
-        self._topics: Dict[str, _Topic] = {}
+        self._topics: Dict[str, WriterChannel] = {}
         self._schemas: Dict[Tuple[str, str, bytes], int] = {}
         self._message_count = 0
         self._chunk_count = 0
@@ -267,7 +239,7 @@ class EpisodeWriter:
             entry = self._topics.get(topic)
             if entry is None:
                 raise TopicError(f'topic {topic!r} is not registered; call register_topic first')
-            data = self._encode(entry, message)
+            data = entry.encode(message)
             seq = entry.sequence if sequence is None else int(sequence)
             before = self._stream.tell()
             self._writer.add_message(entry.channel_id, log_time=log_time_ns, data=data,
@@ -370,33 +342,8 @@ class EpisodeWriter:
         channel_id = self._writer.register_channel(
             topic=topic, message_encoding=SERIALIZATION_FORMAT, schema_id=self._schemas[key],
             metadata=channel_metadata)
-        self._topics[topic] = _Topic(topic, msg_type, channel_id, data.decode('utf-8'),
-                                     profiles, type_hash, canonicalise=canonicalise)
-
-    def _encode(self, entry: _Topic, message: Any) -> bytes:
-        if isinstance(message, (bytes, bytearray, memoryview)):
-            data = bytes(message)
-            if len(data) < 4 or data[:2] not in _CDR_HEADERS:
-                raise ValueError(
-                    f'raw message for {entry.name!r} does not start with a CDR encapsulation '
-                    f'header (got {data[:4]!r}); pass rclpy.serialization.serialize_message '
-                    'output or a dict')
-            if not entry.canonicalise:
-                return data
-            if entry.sizer is None:
-                try:
-                    entry.sizer = CdrSizer(entry.msg_type, entry.schema_text)
-                except CdrLayoutError:  # e.g. wstring fields: store the bytes as given
-                    entry.canonicalise = False
-                    return data
-            try:
-                return entry.sizer.canonical(data)
-            except CdrLayoutError as error:
-                raise ValueError(f'raw message for {entry.name!r} ({entry.msg_type}): '
-                                 f'{error}') from None
-        if entry.encoder is None:
-            entry.encoder = serialize_dynamic(entry.msg_type, entry.schema_text)[entry.msg_type]
-        return entry.encoder(_coerce(message) if isinstance(message, dict) else message)
+        self._topics[topic] = WriterChannel(topic, msg_type, channel_id, data.decode('utf-8'),
+                                            profiles, type_hash, canonicalise=canonicalise)
 
     def _flush(self) -> None:
         self._check_open()
@@ -465,65 +412,3 @@ class _WriterLock:
             if pending is not None:
                 finaliser, signum = pending
                 finaliser.finalise(signum, None)
-
-
-class SignalFinaliser:
-    """Closes an ``EpisodeWriter`` on SIGINT / SIGTERM, then hands the signal on.
-
-    After closing, the previously installed handler runs (SIGINT: Python's default raises
-    KeyboardInterrupt); a default-action signal raises ``SystemExit(128 + signum)``, an
-    ignored one is dropped. A signal that interrupts a ``write`` in the same thread is
-    handled when that write returns, so the chunk being built is never torn.
-    """
-
-    def __init__(self, writer: EpisodeWriter,
-                 signals: Iterable[int] = (signal.SIGINT, signal.SIGTERM)):
-        """Install the handlers (main thread only, as Python requires)."""
-        if threading.current_thread() is not threading.main_thread():
-            raise RuntimeError('signal handlers can only be installed from the main thread')
-        self._writer = writer
-        self._previous: Dict[int, Any] = {}
-        for signum in signals:
-            self._previous[signum] = signal.signal(signum, self._handle)
-
-    @property
-    def installed(self) -> bool:
-        """Return True while the handlers are installed."""
-        return bool(self._previous)
-
-    def uninstall(self) -> None:
-        """Restore the previous handlers (idempotent)."""
-        previous, self._previous = self._previous, {}
-        for signum, handler in previous.items():
-            signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
-
-    def finalise(self, signum: int, frame: Any) -> None:
-        """Close the writer, restore the handlers and pass the signal on."""
-        previous = self._previous.get(signum, signal.SIG_DFL)
-        try:
-            self._writer.close()
-        finally:
-            self.uninstall()
-        if callable(previous):
-            previous(signum, frame)
-        elif previous != signal.SIG_IGN:
-            raise SystemExit(128 + int(signum))
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if not self._writer._signal_arrived(self, signum):
-            self.finalise(signum, frame)
-
-    def __enter__(self) -> 'SignalFinaliser':
-        """Return self."""
-        return self
-
-    def __exit__(self, exc_type, exc, traceback) -> None:
-        """Restore the previous handlers."""
-        self.uninstall()
-
-
-def install_signal_finaliser(writer: EpisodeWriter,
-                             signals: Iterable[int] = (signal.SIGINT, signal.SIGTERM)
-                             ) -> SignalFinaliser:
-    """Close ``writer`` when one of ``signals`` arrives (see ``SignalFinaliser``)."""
-    return SignalFinaliser(writer, signals)
