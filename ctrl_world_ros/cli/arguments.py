@@ -3,11 +3,11 @@
 A command group (``improve``, ``evaluate``, ``sim``, ``bag``), the progress switch
 (``--quiet``), the human labels switch (``--no-human-labels``), the simulator's image size
 (``--height`` / ``--width``) and the world model of the imagined episodes (``--model``,
-``--sampler``, ``--device``, ``--adapter``).
+``--sampler``, ``--device``, ``--adapter``; both parsed back by :func:`scene_settings`).
 """
 
 import argparse
-from typing import Tuple
+from typing import Any, Dict, Tuple
 
 from ctrl_world_ros.model.sampler import SAMPLER_PRESETS
 from ctrl_world_ros.rollout.settings import SIMULATOR_ADAPTER
@@ -49,3 +49,9 @@ def add_world_model(parser: argparse.ArgumentParser) -> None:
                         help='joint-velocity adapter of the imagined robot (default: '
                         f'{SIMULATOR_ADAPTER}: the simulator arm model; e.g. impedance, '
                         'the fit to DROID)')
+
+
+def scene_settings(args: argparse.Namespace) -> Dict[str, Any]:
+    """Return the ``ImaginedSceneSettings`` fields of the image-size and world-model options."""
+    return {'image_height': args.height, 'image_width': args.width, 'model': args.model,
+            'sampler_preset': args.sampler, 'device': args.device, 'adapter': args.adapter}

@@ -21,7 +21,7 @@ from ctrl_world_ros.bag.episode_reader import EpisodeReader
 from ctrl_world_ros.bag.export import export_contact_sheet, export_episode_video
 from ctrl_world_ros.bag.rewrite import set_episode_outcome
 from ctrl_world_ros.cli.arguments import (
-    add_image_size, add_no_human_labels, add_quiet, add_world_model)
+    add_image_size, add_no_human_labels, add_quiet, add_world_model, scene_settings)
 from ctrl_world_ros.evaluation.policy_eval import (
     DEFAULT_TASKS, PolicyEvalConfig, PolicyEvaluation, read_results)
 from ctrl_world_ros.evaluation.policy_report import HUMAN_PREFIX, json_safe, write_report
@@ -83,10 +83,8 @@ def run_policies(args: argparse.Namespace) -> int:
         from ctrl_world_ros.evaluation.image_judge import judge_function
         config = PolicyEvalConfig(
             policies=tuple(args.policies), tasks=tuple(args.tasks), seeds=args.seeds,
-            first_seed=args.first_seed, max_steps=args.max_steps, image_height=args.height,
-            image_width=args.width, model=args.model, sampler_preset=args.sampler,
-            device=args.device, adapter=args.adapter, imagine=not args.no_imagine,
-            record=not args.no_record)
+            first_seed=args.first_seed, max_steps=args.max_steps, imagine=not args.no_imagine,
+            record=not args.no_record, **scene_settings(args))
         with closing(PolicyEvaluation(config, out, judge_function())) as evaluation:
             ran, failed = evaluation.run(progress=not args.quiet)
         print(f'{ran} trials run, {failed} failed (see {out / "errors.jsonl"})'

@@ -6,7 +6,7 @@ budget, the simulator's image size and the world model.
 
 import argparse
 
-from ctrl_world_ros.cli.arguments import add_image_size, add_world_model
+from ctrl_world_ros.cli.arguments import add_image_size, add_world_model, scene_settings
 from ctrl_world_ros.improvement.loop import IMAGINATIONS
 from ctrl_world_ros.improvement.perturbations import ParaphraseConfig
 
@@ -51,6 +51,4 @@ def rollout_settings(args: argparse.Namespace) -> dict:
             'paraphrase_fraction': args.paraphrase_fraction,
             'arm_fraction': args.arm_fraction, 'arm_offset_rad': args.arm_offset,
             'prelude_steps': args.prelude_steps, 'paraphrases': paraphrase_config(args),
-            'image_height': args.height, 'image_width': args.width, 'model': args.model,
-            'sampler_preset': args.sampler, 'device': args.device, 'adapter': args.adapter,
-            'imagination': args.imagine_in}
+            'imagination': args.imagine_in, **scene_settings(args)}

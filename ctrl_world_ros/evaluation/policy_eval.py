@@ -32,6 +32,7 @@ from ctrl_world_ros.bag.episode_writer import EpisodeWriter
 from ctrl_world_ros.evaluation.environments import (  # noqa: F401 (scene_start re-exported)
     copy_views, ImaginedEnvironment, OpenWriter, scene_start, SimEnvironment)
 from ctrl_world_ros.evaluation.records import read_records, run_batch, write_settings
+from ctrl_world_ros.evaluation.scene_settings import ImaginedSceneSettings, own_fields_first
 from ctrl_world_ros.model.loading import LoadedModel
 from ctrl_world_ros.policies.base import CameraCalibration, Policy
 from ctrl_world_ros.policies.registry import make_policy
@@ -40,7 +41,7 @@ from ctrl_world_ros.robot.validation import check_int
 from ctrl_world_ros.rollout.engine import ImaginationEngine
 from ctrl_world_ros.rollout.initial_observation import InitialObservation
 from ctrl_world_ros.rollout.session import build_engine, load_world_model
-from ctrl_world_ros.rollout.settings import ImaginationSettings, SIMULATOR_ADAPTER
+from ctrl_world_ros.rollout.settings import ImaginationSettings
 from ctrl_world_ros.sim.tasks import TASKS
 
 if TYPE_CHECKING:
@@ -54,7 +55,7 @@ DEFAULT_TASKS = ('pick_place', 'stack', 'place_on_towel')
 
 
 @dataclass(frozen=True)
-class PolicyEvalConfig:
+class PolicyEvalConfig(ImaginedSceneSettings):
     """What to evaluate and how.
 
     Attributes:
@@ -64,16 +65,10 @@ class PolicyEvalConfig:
         first_seed: simulator seed of the first trial (trial i uses first_seed + i; the
             training datasets draw their scene seeds at random from [0, 2**31)).
         max_steps: step budget of each episode (15 steps = 1 s).
-        image_height: simulator image height, px.
-        image_width: simulator image width, px.
-        model: world model (checkpoint folder, 'default', or 'random:NAME').
-        sampler_preset: diffusion sampler preset of the world model.
-        device: torch device of the world model.
-        adapter: joint-velocity adapter of the imagined episodes (default: the simulator's
-            arm, :data:`~ctrl_world_ros.rollout.settings.SIMULATOR_ADAPTER`).
         imagine: also run each trial in the world model (False: simulator only).
         record: write both episodes to MCAP.
 
+    The image size and the world model are its :class:`ImaginedSceneSettings` fields.
     """
 
     policies: Tuple[str, ...]
@@ -81,12 +76,6 @@ class PolicyEvalConfig:
     seeds: int = 20
     first_seed: int = 0
     max_steps: int = 225
-    image_height: int = 192
-    image_width: int = 320
-    model: str = 'default'
-    sampler_preset: str = 'fast'
-    device: str = 'cpu'
-    adapter: str = SIMULATOR_ADAPTER
     imagine: bool = True
     record: bool = True
 
@@ -113,9 +102,9 @@ class PolicyEvalConfig:
                                    sampler_preset=self.sampler_preset, adapter=self.adapter)
 
     def to_dict(self) -> dict:
-        """Return a JSON-ready dict of the fields."""
-        return {key: list(value) if isinstance(value, tuple) else value
-                for key, value in asdict(self).items()}
+        """Return a JSON-ready dict of the fields (its own first, then the scene's)."""
+        return own_fields_first({key: list(value) if isinstance(value, tuple) else value
+                                 for key, value in asdict(self).items()}, ImaginedSceneSettings)
 
 
 @dataclass(frozen=True)

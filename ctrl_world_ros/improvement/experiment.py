@@ -169,10 +169,7 @@ class ExperimentConfig(RolloutSettings):
         return PolicyEvalConfig(
             policies=(policy_spec(policy_folder),), tasks=self.evaluation_tasks,
             seeds=self.eval_seeds, first_seed=first_seed, max_steps=self.max_steps,
-            image_height=self.image_height, image_width=self.image_width, model=self.model,
-            sampler_preset=self.sampler_preset, device=self.device, adapter=self.adapter,
-            imagine=False,
-            record=self.record_evaluations)
+            imagine=False, record=self.record_evaluations, **self.scene_settings())
 
     def to_dict(self) -> dict:
         """Return a JSON-ready dict of the fields."""

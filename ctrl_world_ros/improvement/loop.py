@@ -34,6 +34,7 @@ from ctrl_world_ros.evaluation.policy_eval import (
     Judge, Judgement, PolicyEvalConfig, Prelude, run_imagined_episode, run_sim_episode, Trial,
     WorldModelRun)
 from ctrl_world_ros.evaluation.records import read_records, run_batch, write_settings
+from ctrl_world_ros.evaluation.scene_settings import ImaginedSceneSettings, own_fields_first
 from ctrl_world_ros.improvement.perturbations import (
     ParaphraseConfig, Paraphraser, Perturbation, plan_perturbations)
 from ctrl_world_ros.policies.registry import JointInterpolationPolicy, make_policy
@@ -41,7 +42,7 @@ from ctrl_world_ros.robot.description import RobotDescription
 from ctrl_world_ros.robot.validation import check_int
 from ctrl_world_ros.rollout.initial_observation import from_droid_episode, InitialObservation
 from ctrl_world_ros.rollout.session import observation_from_episode
-from ctrl_world_ros.rollout.settings import SetupError, SIMULATOR_ADAPTER
+from ctrl_world_ros.rollout.settings import SetupError
 from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
 from ctrl_world_ros.sim.tasks import check_task_name
 
@@ -58,7 +59,7 @@ NOT_JUDGED = 'not judged: awaiting a human label (ctrl-world evaluate label)'
 
 
 @dataclass(frozen=True, kw_only=True)
-class RolloutSettings:
+class RolloutSettings(ImaginedSceneSettings):
     """How the imagined rollouts run: the fields ImproveConfig and ExperimentConfig share.
 
     Attributes:
@@ -69,17 +70,12 @@ class RolloutSettings:
         arm_offset_rad: largest per-joint offset of a random arm state, rad.
         prelude_steps: steps of the joint motion to a random arm state (15 = 1 s).
         paraphrases: where paraphrases come from.
-        image_height: simulator image height of the first observation, px.
-        image_width: simulator image width, px.
-        model: world model (checkpoint folder, 'default', or 'random:NAME').
-        sampler_preset: diffusion sampler preset of the world model.
-        device: torch device of the world model.
-        adapter: joint-velocity adapter of the imagined rollouts (default: the simulator's
-            arm, :data:`~ctrl_world_ros.rollout.settings.SIMULATOR_ADAPTER`).
         imagination: 'world_model' (the loop), or 'simulator': the same rollouts run in
             the reference simulator instead, judged the same way (an upper-bound control
             of what a perfect world model would give; it uses simulator data).
 
+    The first observation's image size and the world model are its
+    :class:`~ctrl_world_ros.evaluation.scene_settings.ImaginedSceneSettings` fields.
     """
 
     rollouts: int = 8
@@ -89,12 +85,6 @@ class RolloutSettings:
     arm_offset_rad: float = 0.25
     prelude_steps: int = 30
     paraphrases: ParaphraseConfig = field(default_factory=ParaphraseConfig)
-    image_height: int = 192
-    image_width: int = 320
-    model: str = 'default'
-    sampler_preset: str = 'fast'
-    device: str = 'cpu'
-    adapter: str = SIMULATOR_ADAPTER
     imagination: str = 'world_model'
 
     def rollout_settings(self) -> dict:
@@ -167,9 +157,7 @@ class ImproveConfig(RolloutSettings):
         return PolicyEvalConfig(policies=(self.policy,), tasks=self.tasks or ('pick_place',),
                                 seeds=self.seeds,
                                 first_seed=self.first_seed, max_steps=self.max_steps,
-                                image_height=self.image_height, image_width=self.image_width,
-                                model=self.model, sampler_preset=self.sampler_preset,
-                                device=self.device, adapter=self.adapter)
+                                **self.scene_settings())
 
     def to_dict(self) -> dict:
         """Return a JSON-ready dict of the fields."""
@@ -177,8 +165,7 @@ class ImproveConfig(RolloutSettings):
         data['tasks'] = list(self.tasks)
         data['initial'] = list(self.initial)
         # Its own fields first, as before the rollout settings were shared.
-        return {**{key: value for key, value in data.items()
-                   if key not in RolloutSettings.__dataclass_fields__}, **data}
+        return own_fields_first(data, RolloutSettings)
 
 
 @dataclass(frozen=True)
