@@ -71,7 +71,33 @@ class _NullWriter:
         """Nothing to flush."""
 
 
-class SimEnvironment(Environment):
+class _RecordedEnvironment(Environment):
+    """What both environments hold: what the agents are told, the episode file, the steps.
+
+    Args:
+        instruction: what the agents are told (None: the episode's own instruction).
+        open_writer: opens the episode file at reset (None: not recorded).
+
+    """
+
+    def __init__(self, instruction: Optional[str], open_writer: Optional[OpenWriter]):
+        """Hold the instruction override and the writer opener; no episode yet."""
+        self._told = instruction
+        self._open_writer = open_writer
+        self._steps = 0
+        self.writer: Optional[EpisodeWriter] = None
+
+    def _told_or(self, own: str) -> str:
+        """Return the instruction the agents are told, ``own`` (the episode's) by default."""
+        return own if self._told is None else self._told
+
+    @property
+    def steps(self) -> int:
+        """Return the steps run (simulated or imagined) since the reset."""
+        return self._steps
+
+
+class SimEnvironment(_RecordedEnvironment):
     """The simulator reset to one (task, seed) scene; one ``env.step`` per action.
 
     Args:
@@ -90,13 +116,10 @@ class SimEnvironment(Environment):
                  instruction: Optional[str] = None,
                  open_writer: Optional[OpenWriter] = None):
         """Drive ``env`` in the scene of (task, seed)."""
+        super().__init__(instruction, open_writer)
         self._env = env
         self._task = task
         self._seed = seed
-        self._told = instruction
-        self._open_writer = open_writer
-        self._steps = 0
-        self.writer: Optional[EpisodeWriter] = None
 
     def reset(self) -> str:
         """Reset the simulator to the scene; record the instruction and first observation."""
@@ -108,7 +131,7 @@ class SimEnvironment(Environment):
         self.observation = env.reset(task=self._task, seed=self._seed)
         self.calibration = env.calibration()
         self.task_instruction = self.observation.instruction
-        self.instruction = self.task_instruction if self._told is None else self._told
+        self.instruction = self._told_or(self.task_instruction)
         self.start = scene_start(self.observation, self._task, self._seed,
                                  env.rig_calibration())
         self.first_images = copy_views(self.observation.images)
@@ -124,11 +147,6 @@ class SimEnvironment(Environment):
         if self._recorder is not None:
             self._recorder.write(self.observation, 0)
         return self.instruction
-
-    @property
-    def steps(self) -> int:
-        """Return the steps run since the reset."""
-        return self._steps
 
     def observe(self) -> PolicyObservation:
         """Return the latest simulator observation as the policy sees it."""
@@ -148,7 +166,7 @@ class SimEnvironment(Environment):
         self._sink.flush_chunk()
 
 
-class ImaginedEnvironment(Environment):
+class ImaginedEnvironment(_RecordedEnvironment):
     """The world model from one first observation; one ``engine.step`` per chunk.
 
     Args:
@@ -170,21 +188,18 @@ class ImaginedEnvironment(Environment):
                  instruction: Optional[str] = None,
                  open_writer: Optional[OpenWriter] = None):
         """Imagine episodes of ``engine`` from ``start``."""
+        super().__init__(instruction, open_writer)
         self._engine = engine
         self._imagination = imagination
         self._start = start
         self._seed = seed
         self._calibration = calibration
-        self._told = instruction
-        self._open_writer = open_writer
-        self._steps = 0
-        self.writer: Optional[EpisodeWriter] = None
 
     def reset(self) -> str:
         """Reset the engine to the start; record the instruction and first observation."""
         engine = self._engine
         state = engine.reset(self._start, seed=self._seed)
-        self.instruction = self._start.instruction if self._told is None else self._told
+        self.instruction = self._told_or(self._start.instruction)
         self.images = {view: engine.image[index] for index, view in enumerate(VIEWS)}
         self._joints, self._gripper = state.joint_position, state.gripper_position
         self._steps = 0
@@ -202,11 +217,6 @@ class ImaginedEnvironment(Environment):
                             self._twin.last_finger, 0.0, state.pose, 0)
         self.first_images = copy_views(self.images)
         return self.instruction
-
-    @property
-    def steps(self) -> int:
-        """Return the steps imagined since the reset."""
-        return self._steps
 
     def observe(self) -> PolicyObservation:
         """Return the latest imagined frames and state as the policy sees them."""
