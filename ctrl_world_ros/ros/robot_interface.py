@@ -7,8 +7,8 @@ interface (command subscriptions, observation publishers, ``/clock``, ``~/reset`
 every command with :class:`ctrl_world_ros.rollout.command_buffer.CommandBuffer` (wrong
 lengths and NaN / Inf refused, out-of-range velocities rescaled as DROID does, each with a
 warning), batches the commands into chunks, turns each chunk into the observations of its
-steps in one worker thread, publishes every step with its sim-time stamp, advances
-``/clock`` and records every episode to MCAP.
+steps in one worker thread (:class:`ctrl_world_ros.ros.job_worker.JobWorker`), publishes
+every step with its sim-time stamp, advances ``/clock`` and records every episode to MCAP.
 
 A subclass says what a chunk does to the robot: :meth:`RobotNode._prepare` (load what it
 needs), :meth:`RobotNode._begin_episode` (the observation of step 0) and
@@ -32,8 +32,7 @@ The node process around it (start-up, spin, exit status) is
 :mod:`ctrl_world_ros.ros.node_startup`; the topics' QoS :mod:`ctrl_world_ros.ros.topic_qos`.
 """
 
-from dataclasses import dataclass, field
-import queue
+from dataclasses import dataclass
 import threading
 import time
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Type
@@ -64,6 +63,7 @@ from ctrl_world_ros.rollout.command_buffer import (
     CommandBuffer, CommandBufferConfig, CommandChunk, CommandResult)
 from ctrl_world_ros.ros import conversions
 from ctrl_world_ros.ros.episode_recorder import EpisodeRecorder, RecordedTopic
+from ctrl_world_ros.ros.job_worker import JobWorker
 from ctrl_world_ros.ros.node_config import (
     resolve_record_folder, RobotNodeConfig, SetupError, VIEWS)
 from ctrl_world_ros.ros.node_startup import declare_config, print_to_stderr, SHUTDOWN_WAIT_S
@@ -113,16 +113,6 @@ class EpisodeStart:
     extra: Any = None
 
 
-@dataclass
-class _WorkItem:
-    """A function for the worker thread, and its outcome."""
-
-    function: Callable[[], Any]
-    done: threading.Event = field(default_factory=threading.Event)
-    result: Any = None
-    error: Optional[BaseException] = None
-
-
 class RobotNode(Node):
     """Base of the robot nodes: the DROID interface around chunks of commands.
 
@@ -142,12 +132,12 @@ class RobotNode(Node):
 
         """
         super().__init__(node_name, **node_options)
-        self._worker: Optional[threading.Thread] = None
+        self._worker = JobWorker(f'{self.get_name()}_worker', self._job_done,
+                                 self._release_worker)
         self._recorder: Optional[EpisodeRecorder] = None
         self._stop = threading.Event()
         self._abandoned = False
         self._outputs_closed = False
-        self._jobs: 'queue.Queue[Optional[_WorkItem]]' = queue.Queue()
         try:
             self._setup(config_class)
         except BaseException:
@@ -249,8 +239,6 @@ class RobotNode(Node):
         self._create_interface()
         if config.DYNAMIC:
             self.add_on_set_parameters_callback(self._check_dynamic_parameters)
-        self._worker = threading.Thread(target=self._work, name=f'{self.get_name()}_worker',
-                                        daemon=False)
         self._worker.start()
         with self._lock:
             self._busy = True
@@ -525,7 +513,7 @@ class RobotNode(Node):
                 return
             self._busy = True
             episode = self._episode
-        self._jobs.put(_WorkItem(lambda: self._run_and_publish(chunk, episode)))
+        self._worker.submit(lambda: self._run_and_publish(chunk, episode))
 
     def _limit_to_episode(self, chunk: CommandChunk) -> Optional[CommandChunk]:
         """Cut ``chunk`` to the steps left before max_episode_steps (lock held)."""
@@ -553,42 +541,23 @@ class RobotNode(Node):
 
     def _call_in_worker(self, function: Callable[[], Any]) -> Any:
         """Run ``function`` in the worker thread and return its result (busy already set)."""
-        worker = self._worker
-        if self._stop.is_set() or worker is None or not worker.is_alive():
-            with self._lock:
-                self._busy = False
-                self._idle.notify_all()
+        if self._stop.is_set() or not self._worker.alive:
+            self._job_done()
             raise RuntimeError('the node is shutting down')
-        item = _WorkItem(function)
-        self._jobs.put(item)
-        while not item.done.wait(timeout=0.1):
-            if not worker.is_alive():
-                raise RuntimeError('the node is shutting down')
-        if item.error is not None:
-            raise item.error
-        return item.result
+        return self._worker.call(function)
 
-    def _work(self) -> None:
-        """Run the queued jobs one at a time until the node stops (the worker thread)."""
+    def _job_done(self) -> None:
+        """Mark the node idle once a job is over (in the worker thread, or for a refused one)."""
+        with self._lock:
+            self._busy = False
+            self._idle.notify_all()
+
+    def _release_worker(self) -> None:
+        """Run :meth:`_worker_stopped` as the worker's last act, logging what it raises."""
         try:
-            while True:
-                item = self._jobs.get()
-                if item is None:
-                    return
-                try:
-                    item.result = item.function()
-                except Exception as error:  # handed to whoever waits for the item
-                    item.error = error
-                finally:
-                    with self._lock:
-                        self._busy = False
-                        self._idle.notify_all()
-                    item.done.set()
-        finally:
-            try:
-                self._worker_stopped()
-            except Exception as error:
-                self._log('warning', f'releasing the worker: {type(error).__name__}: {error}')
+            self._worker_stopped()
+        except Exception as error:
+            self._log('warning', f'releasing the worker: {type(error).__name__}: {error}')
 
     def _run_and_publish(self, chunk: CommandChunk, episode: int) -> None:
         try:
@@ -689,13 +658,10 @@ class RobotNode(Node):
     def _stop_worker(self) -> None:
         """Stop the worker: its job stops at the next step; wait up to SHUTDOWN_WAIT_S."""
         self._stop.set()
-        if self._worker is not None and self._worker.is_alive():
-            self._jobs.put(None)
-            self._worker.join(timeout=SHUTDOWN_WAIT_S)
-            if self._worker.is_alive():
-                self._abandoned = True
-                self._log('warning', f'the job in progress did not stop within '
-                          f'{SHUTDOWN_WAIT_S:g} s; closing the episode and exiting without it')
+        if not self._worker.stop(SHUTDOWN_WAIT_S):
+            self._abandoned = True
+            self._log('warning', f'the job in progress did not stop within '
+                      f'{SHUTDOWN_WAIT_S:g} s; closing the episode and exiting without it')
         clock_lock = getattr(self, '_clock_lock', None)  # None when the set-up failed early
         if clock_lock is not None:
             with clock_lock:
