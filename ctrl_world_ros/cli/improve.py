@@ -20,8 +20,8 @@ from pathlib import Path
 import sys
 
 from ctrl_world_ros.cli import improve_experiment
-from ctrl_world_ros.cli.arguments import add_command_group, add_no_human_labels, add_quiet
-from ctrl_world_ros.cli.rollout_arguments import add_rollout_arguments, rollout_settings
+from ctrl_world_ros.cli.arguments import (
+    add_command_group, add_no_human_labels, add_quiet, add_rollout_arguments, rollout_settings)
 from ctrl_world_ros.improvement.loop import ImproveConfig, ImprovementLoop
 from ctrl_world_ros.improvement.results import export_rollouts, write_summary
 

@@ -13,8 +13,7 @@ import json
 from pathlib import Path
 import sys
 
-from ctrl_world_ros.cli.arguments import add_quiet
-from ctrl_world_ros.cli.rollout_arguments import add_rollout_arguments, rollout_settings
+from ctrl_world_ros.cli.arguments import add_quiet, add_rollout_arguments, rollout_settings
 from ctrl_world_ros.improvement.experiment import (
     DEFAULT_FINETUNE, ExperimentConfig, run_experiment)
 
