@@ -70,8 +70,9 @@ import torch
 from ctrl_world_ros.robot.actions import (ARM_DOF, CONTROL_HZ, MAX_JOINT_DELTA_RAD,
                                           normalize_joint_velocity)
 from ctrl_world_ros.robot.adapters.base import (
-    AdapterHistory, CHUNK_STEPS, JointVelocityAdapter, RecordedEpisode)
+    AdapterHistory, CHUNK_STEPS, RecordedEpisode)
 from ctrl_world_ros.robot.adapters.chunks import ChunkSet, extract_chunks
+from ctrl_world_ros.robot.adapters.json_file import JsonFileAdapter
 from ctrl_world_ros.robot.adapters.tracking import flange_frame, FlangeFrame
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
 
@@ -584,7 +585,7 @@ HISTORY_STEPS = max(c.steps for c in HISTORY_CANDIDATES)
 """Steps of history the candidates use at most."""
 
 
-class ImpedanceAdapter(JointVelocityAdapter):
+class ImpedanceAdapter(JsonFileAdapter):
     """The fitted impedance model (module doc) as an adapter.
 
     Any N: the arm state carries over from step to step; the Jacobian is refreshed at
@@ -593,6 +594,9 @@ class ImpedanceAdapter(JointVelocityAdapter):
     """
 
     name = 'impedance'
+    file_format = FORMAT
+    file_version = FORMAT_VERSION
+    file_kind = 'impedance adapter'
 
     def __init__(self, model: ImpedanceModel, metadata: Optional[dict] = None,
                  fk: Optional[ForwardKinematics] = None,
@@ -737,25 +741,15 @@ class ImpedanceAdapter(JointVelocityAdapter):
             state = (positions[:, k + 1], w + gain * error, target + error)
         return state
 
-    def to_json(self) -> dict:
-        """Return the JSON-ready description: format, config, parameters, metadata."""
+    def _json_fields(self) -> dict:
+        """Return the JSON-ready config, parameters, physical values, gripper and history."""
         return {
-            'format': FORMAT,
-            'version': FORMAT_VERSION,
             'config': asdict(self.config),
             'parameters': self.model.parameters_dict(),
             'physical': self.model.physical(),
             'gripper': asdict(self.gripper),
             'history': asdict(self.history_config),
-            'metadata': self.metadata,
         }
-
-    def save(self, path: PathLike) -> Path:
-        """Write the adapter as JSON to ``path`` (parent folders created)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(self.to_json(), indent=1) + '\n', encoding='utf-8')
-        return path
 
     @classmethod
     def from_json(cls, data: dict, source: str = 'impedance adapter') -> 'ImpedanceAdapter':
@@ -765,13 +759,7 @@ class ImpedanceAdapter(JointVelocityAdapter):
             ValueError: not an impedance-adapter description, or malformed.
 
         """
-        if not isinstance(data, dict) or data.get('format') != FORMAT:
-            raise ValueError(f'{source}: not an impedance-adapter file (format field '
-                             f'{data.get("format") if isinstance(data, dict) else None!r}, '
-                             f'expected {FORMAT!r})')
-        if data.get('version') != FORMAT_VERSION:
-            raise ValueError(f'{source}: unsupported version {data.get("version")!r} '
-                             f'(expected {FORMAT_VERSION})')
+        cls.check_json(data, source)
         try:
             model = ImpedanceModel(ImpedanceConfig(**data['config']))
             model.load_parameters_dict(data['parameters'])
@@ -782,24 +770,6 @@ class ImpedanceAdapter(JointVelocityAdapter):
         except ValueError as error:
             raise ValueError(f'{source}: {error}') from error
         return cls(model, data.get('metadata'), gripper=gripper, history=history)
-
-    @classmethod
-    def load(cls, path: PathLike) -> 'ImpedanceAdapter':
-        """Read an adapter written by :meth:`save`.
-
-        Raises:
-            FileNotFoundError: no file at ``path``.
-            ValueError: the file is not a valid impedance-adapter JSON.
-
-        """
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f'no impedance adapter file at {path}')
-        try:
-            data = json.loads(path.read_text(encoding='utf-8'))
-        except json.JSONDecodeError as error:
-            raise ValueError(f'{path}: not valid JSON ({error})') from error
-        return cls.from_json(data, str(path))
 
     @classmethod
     def fit(cls, episodes: Sequence[RecordedEpisode], config: ImpedanceConfig = ImpedanceConfig(),

@@ -23,17 +23,15 @@ the result is saved as readable JSON.
 """
 
 from dataclasses import asdict, dataclass, field
-import json
-from pathlib import Path
-from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 
 from ctrl_world_ros.robot.actions import ARM_DOF
-from ctrl_world_ros.robot.adapters.base import (
-    CHUNK_STEPS, JointVelocityAdapter, RecordedEpisode)
+from ctrl_world_ros.robot.adapters.base import CHUNK_STEPS, RecordedEpisode
 from ctrl_world_ros.robot.adapters.chunks import ChunkSet, extract_chunks, holdout_split
+from ctrl_world_ros.robot.adapters.json_file import JsonFileAdapter
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
 
 FORMAT = 'ctrl_world_ros.tracking_adapter'
@@ -47,8 +45,6 @@ _DRIVE_SCALE = 5.0
 
 _JACOBIAN_STEP = 1e-6
 """Central-difference step of the flange Jacobian, rad."""
-
-PathLike = Union[str, Path]
 
 
 @dataclass(frozen=True)
@@ -305,7 +301,7 @@ class TrackingModel(torch.nn.Module):
                 param.copy_(value)
 
 
-class TrackingAdapter(JointVelocityAdapter):
+class TrackingAdapter(JsonFileAdapter):
     """The fitted tracking model (module doc) as an adapter.
 
     Any N: the ARX state carries over from step to step; the Jacobian is refreshed
@@ -313,6 +309,9 @@ class TrackingAdapter(JointVelocityAdapter):
     """
 
     name = 'tracking'
+    file_format = FORMAT
+    file_version = FORMAT_VERSION
+    file_kind = 'tracking adapter'
 
     def __init__(self, model: TrackingModel, metadata: Optional[dict] = None,
                  fk: Optional[ForwardKinematics] = None) -> None:
@@ -346,22 +345,12 @@ class TrackingAdapter(JointVelocityAdapter):
             positions = self.simulate(torch.from_numpy(q0), torch.from_numpy(velocities))
         return positions.numpy()
 
-    def to_json(self) -> dict:
-        """Return the JSON-ready description: format, config, parameters, metadata."""
+    def _json_fields(self) -> dict:
+        """Return the JSON-ready config and parameters."""
         return {
-            'format': FORMAT,
-            'version': FORMAT_VERSION,
             'config': asdict(self.config),
             'parameters': self.model.parameters_dict(),
-            'metadata': self.metadata,
         }
-
-    def save(self, path: PathLike) -> Path:
-        """Write the adapter as JSON to ``path`` (parent folders created)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(self.to_json(), indent=1) + '\n', encoding='utf-8')
-        return path
 
     @classmethod
     def from_json(cls, data: dict, source: str = 'tracking adapter') -> 'TrackingAdapter':
@@ -371,13 +360,7 @@ class TrackingAdapter(JointVelocityAdapter):
             ValueError: not a tracking-adapter description, or malformed.
 
         """
-        if not isinstance(data, dict) or data.get('format') != FORMAT:
-            raise ValueError(f'{source}: not a tracking-adapter file (format field '
-                             f'{data.get("format") if isinstance(data, dict) else None!r}, '
-                             f'expected {FORMAT!r})')
-        if data.get('version') != FORMAT_VERSION:
-            raise ValueError(f'{source}: unsupported version {data.get("version")!r} '
-                             f'(expected {FORMAT_VERSION})')
+        cls.check_json(data, source)
         try:
             config = dict(data['config'])
             config['knots'] = tuple(config.get('knots', ()))
@@ -386,24 +369,6 @@ class TrackingAdapter(JointVelocityAdapter):
         except (KeyError, TypeError) as error:
             raise ValueError(f'{source}: malformed tracking adapter ({error})') from error
         return cls(model, data.get('metadata'))
-
-    @classmethod
-    def load(cls, path: PathLike) -> 'TrackingAdapter':
-        """Read an adapter written by :meth:`save`.
-
-        Raises:
-            FileNotFoundError: no file at ``path``.
-            ValueError: the file is not a valid tracking-adapter JSON.
-
-        """
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f'no tracking adapter file at {path}')
-        try:
-            data = json.loads(path.read_text(encoding='utf-8'))
-        except json.JSONDecodeError as error:
-            raise ValueError(f'{path}: not valid JSON ({error})') from error
-        return cls.from_json(data, str(path))
 
     @classmethod
     def fit(cls, episodes: Sequence[RecordedEpisode],
