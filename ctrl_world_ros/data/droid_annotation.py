@@ -11,6 +11,8 @@ from typing import Sequence, Union
 
 import numpy as np
 
+from ctrl_world_ros.robot.episode import RecordedEpisode
+
 ARM_DOF = 7
 
 PathLike = Union[str, Path]
@@ -21,36 +23,19 @@ class DroidFormatError(ValueError):
 
 
 @dataclass(frozen=True)
-class DroidEpisode:
+class DroidEpisode(RecordedEpisode):
     """One DROID episode at 15 Hz (T control steps).
 
     Attributes:
-        path: the annotation file it was read from.
-        episode_id: DROID episode id.
         instruction: language instruction ('' when the episode has none).
         success: the episode's success label.
-        joint_position: [T, 7] measured joint positions, rad.
-        cartesian_position: [T, 6] measured flange pose, xyz m + scipy euler 'xyz' rad.
-        gripper_position: [T] measured gripper position, 0 open .. 1 closed.
-        joint_velocity: [T, 7] commanded DROID-normalised joint velocities (in [-1, 1]).
-        gripper_action: [T] commanded gripper position, 0 open .. 1 closed.
 
+    The path (the annotation file), DROID episode id and the 15 Hz arrays are those
+    of :class:`~ctrl_world_ros.robot.episode.RecordedEpisode`.
     """
 
-    path: Path
-    episode_id: int
     instruction: str
     success: bool
-    joint_position: np.ndarray
-    cartesian_position: np.ndarray
-    gripper_position: np.ndarray
-    joint_velocity: np.ndarray
-    gripper_action: np.ndarray
-
-    @property
-    def num_steps(self) -> int:
-        """Return the number of 15 Hz control steps T."""
-        return int(self.joint_position.shape[0])
 
 
 def _field(data: dict, key: str, width: int, path: Path) -> np.ndarray:

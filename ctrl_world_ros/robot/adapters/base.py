@@ -12,8 +12,7 @@ cannot use it ignore it (their prediction is the same with or without it).
 
 import abc
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Optional, Protocol, Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -207,26 +206,6 @@ def check_history(q0: np.ndarray, history: Optional[AdapterHistory],
         raise ValueError(f'the last position of the history is {gap:.3g} rad from q0 (it '
                          'must be the chunk start)')
     return history
-
-
-class RecordedEpisode(Protocol):
-    """A recorded 15 Hz episode (T control steps), as the adapters are fitted and scored on.
-
-    ``ctrl_world_ros.data.droid_annotation.DroidEpisode`` is one; the adapters read only
-    these fields (arrays as documented there).
-    """
-
-    path: Path
-    episode_id: int
-    joint_position: np.ndarray
-    cartesian_position: np.ndarray
-    gripper_position: np.ndarray
-    joint_velocity: np.ndarray
-    gripper_action: np.ndarray
-
-    @property
-    def num_steps(self) -> int:
-        """Return the number of 15 Hz control steps T."""
 
 
 class JointVelocityAdapter(abc.ABC):

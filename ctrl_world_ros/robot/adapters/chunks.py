@@ -11,7 +11,8 @@ from typing import List, Optional, Sequence, Tuple
 import numpy as np
 
 from ctrl_world_ros.robot.actions import ARM_DOF
-from ctrl_world_ros.robot.adapters.base import AdapterHistory, CHUNK_STEPS, RecordedEpisode
+from ctrl_world_ros.robot.adapters.base import AdapterHistory, CHUNK_STEPS
+from ctrl_world_ros.robot.episode import RecordedEpisode
 
 EVAL_STRIDE = 5
 """Start-step stride of the evaluation chunks (every 5th step, as Ctrl-World)."""

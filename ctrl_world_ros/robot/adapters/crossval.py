@@ -27,7 +27,7 @@ from typing import (Callable, ClassVar, Dict, List, Mapping, MutableMapping, Opt
 
 import numpy as np
 
-from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter, RecordedEpisode
+from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
 from ctrl_world_ros.robot.adapters.blend import (BlendAdapter, BlendConfig,
                                                  nested_weight_selection, WEIGHT_GRID)
 from ctrl_world_ros.robot.adapters.chunks import extract_chunks
@@ -41,6 +41,7 @@ from ctrl_world_ros.robot.adapters.mlp import MLPConfig, MLPTrainConfig, train_m
 from ctrl_world_ros.robot.adapters.registry import load_adapter, shipped_adapter_names
 from ctrl_world_ros.robot.adapters.tracking import (fit_tracking_structure, TrackingConfig,
                                                     TrackingFitConfig)
+from ctrl_world_ros.robot.episode import RecordedEpisode
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
 
 Fitter = Callable[[Sequence[RecordedEpisode], MutableMapping[str, object]], JointVelocityAdapter]

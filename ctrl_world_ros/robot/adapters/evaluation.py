@@ -26,9 +26,9 @@ from typing import Dict, List, Mapping, Optional, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ctrl_world_ros.robot.adapters.base import (CHUNK_STEPS, HistoryBuffer,
-                                                JointVelocityAdapter, RecordedEpisode)
+from ctrl_world_ros.robot.adapters.base import CHUNK_STEPS, HistoryBuffer, JointVelocityAdapter
 from ctrl_world_ros.robot.adapters.chunks import chunk_histories, ChunkSet, extract_chunks
+from ctrl_world_ros.robot.episode import RecordedEpisode
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
 
 

@@ -69,11 +69,11 @@ import torch
 
 from ctrl_world_ros.robot.actions import (ARM_DOF, CONTROL_HZ, MAX_JOINT_DELTA_RAD,
                                           normalize_joint_velocity)
-from ctrl_world_ros.robot.adapters.base import (
-    AdapterHistory, CHUNK_STEPS, RecordedEpisode)
+from ctrl_world_ros.robot.adapters.base import AdapterHistory, CHUNK_STEPS
 from ctrl_world_ros.robot.adapters.chunks import ChunkSet, extract_chunks
 from ctrl_world_ros.robot.adapters.json_file import JsonFileAdapter
 from ctrl_world_ros.robot.adapters.tracking import flange_frame, FlangeFrame
+from ctrl_world_ros.robot.episode import RecordedEpisode
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
 
 FORMAT = 'ctrl_world_ros.impedance_adapter'

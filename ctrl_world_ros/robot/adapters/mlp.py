@@ -29,11 +29,12 @@ import torch
 import tqdm
 
 from ctrl_world_ros.robot.actions import ARM_DOF
-from ctrl_world_ros.robot.adapters.base import CHUNK_STEPS, ChunkedAdapter, RecordedEpisode
+from ctrl_world_ros.robot.adapters.base import CHUNK_STEPS, ChunkedAdapter
 from ctrl_world_ros.robot.adapters.chunks import (ChunkSet, concatenate_chunks,
                                                   extract_chunks, holdout_split)
 from ctrl_world_ros.robot.adapters.evaluation import joint_mae
 from ctrl_world_ros.robot.adapters.tracking import TrackingAdapter
+from ctrl_world_ros.robot.episode import RecordedEpisode
 
 FORMAT = 'ctrl_world_ros.mlp_adapter'
 """Value of the ``format`` metadata field of an MLP-adapter safetensors file."""

@@ -29,9 +29,10 @@ import numpy as np
 import torch
 
 from ctrl_world_ros.robot.actions import ARM_DOF
-from ctrl_world_ros.robot.adapters.base import CHUNK_STEPS, RecordedEpisode
+from ctrl_world_ros.robot.adapters.base import CHUNK_STEPS
 from ctrl_world_ros.robot.adapters.chunks import ChunkSet, extract_chunks, holdout_split
 from ctrl_world_ros.robot.adapters.json_file import JsonFileAdapter
+from ctrl_world_ros.robot.episode import RecordedEpisode
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
 
 FORMAT = 'ctrl_world_ros.tracking_adapter'
