@@ -263,8 +263,11 @@ def _triangulated(mask: np.ndarray, cameras: Sequence[CameraCalibration],
 
 
 def _nearest_to_rays(pixels) -> Optional[Tuple[np.ndarray, float]]:
-    """Return the point [3] nearest two cameras' rays through pixels ((camera, [2]) x 2)
-    and the rays' distance there, m; None for parallel rays."""
+    """Return the point [3] nearest two rays and their distance there, m.
+
+    The rays run from two cameras through their pixels (``pixels``: (camera, [2] u, v)
+    twice); None for (nearly) parallel rays.
+    """
     rays = []
     for camera, (u, v) in pixels:
         local = np.array([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, 1.0])
