@@ -169,8 +169,9 @@ class CompositePredictor:
             point = renderer.tcp_point(flange)
             before, after = grippers[index], grippers[index + 1]
             if not self._layer.closed and before < GRIPPER_ACTS <= after:
+                fingers = flange if self._model.config.grasp_fit else None
                 held, cleared = find_held_object(self._background, self._valid, cameras,
-                                                 self._rig.on_flange, point, flange,
+                                                 self._rig.on_flange, point, fingers,
                                                  float(gripper_to_finger(before)))
                 if held is not None and held.grasped:
                     self._background = cleared

@@ -172,3 +172,35 @@ def test_a_held_object_leaves_with_the_hand_and_stays_where_it_is_let_go(start):
     for view, (u, v) in enumerate(rest):
         assert seen[view, v, u] and np.all(background[view, v, u] == block)
         assert np.all(frames[1][view, v, u] == block)  # the frame it is let go in
+
+
+@pytest.mark.parametrize('grasp_fit', [False, True])
+def test_with_grasp_fit_a_finger_on_a_block_holds_nothing(start, grasp_fit):
+    from dataclasses import replace
+    from ctrl_world_ros.model.composite.config import get_composite_config
+    from ctrl_world_ros.robot.arm_geometry import ArmRenderer
+    from ctrl_world_ros.robot.camera import project_points
+    from ctrl_world_ros.rollout.composite_predictor import CompositePredictor
+    torch.manual_seed(0)
+    model = CompositeWorldModel(replace(get_composite_config('composite_tiny'), view_height=96,
+                                        view_width=160, held_object=True,
+                                        grasp_fit=grasp_fit)).eval()
+    small = start.resized(96, 160)
+    renderer = ArmRenderer()
+    low = small.joint_position + np.array([0.0, 0.7, 0.0, -0.3, 0.0, 0.9, 0.0])  # 3 cm up
+    flange = renderer.link_poses(low[None])[0][renderer.flange_index]
+    # a block under one finger: 3.6 cm along the closing axis from the grasp point
+    block = renderer.tcp_point(flange) + 0.036 * flange[:3, 1]
+    images = small.images.copy()
+    for view in (0, 1):
+        u, v = np.round(project_points(small.calibration.cameras[view], block)[0]).astype(int)
+        images[view, v - 1:v + 2, u - 1:u + 2] = (30, 80, 200)
+    predictor = CompositePredictor(model, 1)
+    elsewhere = small.joint_position + np.array([1.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    predictor.reset(images, elsewhere, small.calibration)
+    predictor.predict(images, np.repeat(low[None], 6, axis=0),
+                      np.array([0.0, 0.1, 0.2, 0.4, 0.5, 0.5]), np.zeros((6, 7)),
+                      torch.Generator().manual_seed(0), valid_frames=5)
+    layer = predictor._layer
+    assert layer.closed
+    assert (layer.held is None and layer.missed) if grasp_fit else layer.held is not None

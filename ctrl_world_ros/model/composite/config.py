@@ -18,7 +18,7 @@ _LEGACY = types.MappingProxyType({
     'use_arm_warp': False, 'inpaint_memory': False, 'grasp_memory': False,
     'hard_mixture': False, 'reference_frame': False, 'generated_logit_offset': 0.0,
     'remember_generated': True, 'fill_unseen_links': False, 'geometry_rules': False,
-    'held_object': False})
+    'held_object': False, 'grasp_fit': False})
 """Values of fields added later, for config.json files written before them."""
 
 
@@ -91,6 +91,13 @@ class CompositeConfig:
             background memory at the grasp point, drawn moved with it into every published
             frame while held, written into the memory where it is let go; replaces
             ``grasp_memory``; sampling only).
+        grasp_fit: with ``held_object``, a grasp holds only what fits between the open
+            fingers (a finger coming down on an object holds nothing, the wrist camera
+            sees it stay, the policy's check sees the miss), and what is held is carried
+            centred between them (:func:`~ctrl_world_ros.model.composite.held_object.
+            find_held_object` with the flange pose; sampling only). Off in the shipped
+            model: on 20 fresh ranking seeds it agreed with the simulator in 209 / 240
+            trials against 211 without (``docs/results.md``).
         pose_low: lower bound of the pose normalisation (xyz m, euler rad, gripper).
         pose_high: upper bound of the pose normalisation.
 
@@ -127,6 +134,7 @@ class CompositeConfig:
     fill_unseen_links: bool = False
     geometry_rules: bool = True
     held_object: bool = True
+    grasp_fit: bool = False
     pose_low: Tuple[float, ...] = (0.2, -0.6, -0.05, -math.pi, -math.pi, -math.pi, 0.0)
     pose_high: Tuple[float, ...] = (0.9, 0.6, 0.8, math.pi, math.pi, math.pi, 1.0)
 
@@ -169,7 +177,7 @@ class CompositeConfig:
         for name in ('use_memory', 'use_carried', 'use_masks', 'use_arm_warp',
                      'inpaint_memory', 'grasp_memory', 'hard_mixture', 'reference_frame',
                      'remember_generated', 'fill_unseen_links', 'geometry_rules',
-                     'held_object'):
+                     'held_object', 'grasp_fit'):
             if not isinstance(getattr(self, name), bool):
                 _fail(name, getattr(self, name), 'a bool')
         if len(self.pose_low) != 7 or len(self.pose_high) != 7 or not all(

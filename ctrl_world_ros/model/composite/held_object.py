@@ -9,11 +9,12 @@ change gate. Here the robot's own knowledge moves it:
   background memory's pixels that differ from the memory inpainted there from its
   surroundings, connected to such pixels within :data:`SEARCH_RADIUS` of the grasp
   point's projection and nearer their median colour than the background's, are the
-  object (none: the grasp missed, nothing is held). It is held only if it fits between the
-  open fingers (:func:`fits_between_fingers`, its centre triangulated from the two fixed
-  views, where they place it to :data:`FIT_PRECISION`): where a finger comes down on it,
-  the real gripper closes on nothing and it stays (a flange camera sees it stay). Closing
-  fingers push what they hold to their middle, so it is carried centred between them;
+  object (none: the grasp missed, nothing is held). Given the flange pose (the model
+  config's ``grasp_fit``), it is held only if it fits between the open fingers
+  (:func:`fits_between_fingers`, its centre triangulated from the two fixed views, where
+  they place it to :data:`FIT_PRECISION`): where a finger comes down on it, the real
+  gripper closes on nothing and it stays (a flange camera sees it stay). Closing fingers
+  push what they hold to their middle, so it is then carried centred between them;
 * while it is held (:meth:`HeldObjectLayer.draw`): a fixed view shows it moved with the
   grasp point's projection, and where it was the background takes its place; a camera on
   the flange shows a cube of the object's size and median colour at the grasp point;
@@ -83,10 +84,6 @@ TOP_WINDOW = 0.015
 TOP_MARGIN = 20.0
 """How much more (mean RGB distance) the views may disagree on a solid's top than at the
 height they agree on best."""
-
-RUN_MARGIN = 4.0
-"""How much more (mean RGB distance) the views may disagree a little above or below a
-solid's top than on it, for those heights to count as the same flat top."""
 
 TOP_PEAK = 10.0
 """How much more (mean RGB distance) the views must disagree somewhere between the lowest
@@ -305,16 +302,14 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     bowl's floor, on the table they see the same points. The surface is the lowest height
     whose disagreement is within :data:`SUPPORT_MARGIN` of the least (the table, a bowl's
     floor), unless a solid's top lies just below the object let go: the best-agreeing
-    height within :data:`TOP_WINDOW` of ``highest``, below ``highest`` (a minimum, not a
-    disagreement still falling at the object), within :data:`TOP_MARGIN` of the least,
-    with its run of heights that agree as well (:func:`_agreeing_run`) above the lowest
-    one and a disagreement at least :data:`TOP_PEAK` higher somewhere between (the solid's
-    inside); a run at most twice :data:`TOP_WINDOW` long (a bowl's uniform inside agrees
-    all the way up); and seen in both views on something
-    other than what surrounds the footprint (:func:`_seen_on_an_object`). A top is the
-    middle of its run. The sides of a plain block look alike in both views at table
-    height, so without that test a block stacked on it would sink to the table. 0 when
-    fewer than two fixed views see the footprint.
+    height within :data:`TOP_WINDOW` of ``highest``, above the lowest one and below
+    ``highest`` (a minimum, not a disagreement still falling at the object), within
+    :data:`TOP_MARGIN` of the least, with a disagreement at least :data:`TOP_PEAK` higher
+    somewhere between the two (the solid's inside), and seen in both views on something
+    other than what surrounds the footprint (:func:`_seen_on_an_object`). The sides of
+    a plain block look alike in both views at table height, so without that test a block
+    stacked on it would sink to the table. 0 when fewer than two fixed views see the
+    footprint.
 
     Args:
         memory: [V, H, W, 3] uint8 the background memory.
@@ -356,33 +351,13 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     lowest = int(np.argmax(disagreement <= least + SUPPORT_MARGIN))
     start = int(np.searchsorted(levels, levels[-1] - TOP_WINDOW - 1e-9))
     top = start + int(np.argmin(disagreement[start:]))
-    low, high = _agreeing_run(disagreement, top)
-    solid_top = lowest < low and top < len(levels) - 1 and \
-        disagreement[top] <= least + TOP_MARGIN and \
-        disagreement[lowest:top].max() >= disagreement[top] + TOP_PEAK
-    flat = levels[high] - levels[low] <= 2.0 * TOP_WINDOW  # not a bowl's uniform inside
-    if solid_top and flat and all(
-            _seen_on_an_object(memory[view], cameras[view], pixels[top][index],
-                               np.append(np.asarray(xy, np.float64)[:2], levels[top]), size)
-            for index, view in enumerate(views)):
-        return float(levels[low] + levels[high]) / 2.0
+    if lowest < top < len(levels) - 1 and disagreement[top] <= least + TOP_MARGIN and \
+            disagreement[lowest:top].max() >= disagreement[top] + TOP_PEAK and all(
+                _seen_on_an_object(memory[view], cameras[view], pixels[top][index],
+                                   np.append(np.asarray(xy, np.float64)[:2], levels[top]), size)
+                for index, view in enumerate(views)):
+        return float(levels[top])
     return float(levels[lowest])
-
-
-def _agreeing_run(disagreement: np.ndarray, index: int) -> Tuple[int, int]:
-    """Return the first and last level of the run about ``index`` that agree as well.
-
-    The levels next to ``index`` whose disagreement is within :data:`RUN_MARGIN` of its
-    own: the views see a flat top alike a little above and below it, so the top is taken
-    in the run's middle.
-    """
-    limit = disagreement[index] + RUN_MARGIN
-    low = high = index
-    while low > 0 and disagreement[low - 1] <= limit:
-        low -= 1
-    while high < len(disagreement) - 1 and disagreement[high + 1] <= limit:
-        high += 1
-    return low, high
 
 
 def _seen_on_an_object(image: np.ndarray, camera: CameraCalibration, uv: np.ndarray,
