@@ -1,4 +1,4 @@
-"""Benchmark: the held-object layer's grasp decision against the simulator's grasps.
+r"""Benchmark: the held-object layer's grasp decision against the simulator's grasps.
 
 Where the gripper closes, the layer holds an object only if it fits between the open
 fingers (:func:`ctrl_world_ros.model.composite.held_object.find_held_object` with the
@@ -14,7 +14,7 @@ and a last one with the counts (held / missed, judged held / missed / not found)
 
 Example::
 
-    MUJOCO_GL=egl python bench/grasp_fit.py --policy scripted:picker_sloppy@15 \\
+    MUJOCO_GL=egl python bench/grasp_fit.py --policy scripted:picker_sloppy@15 \
         --tasks pick_place place_on_towel --seeds 20 --first-seed 600
 """
 

@@ -1,4 +1,4 @@
-"""Benchmark: the held-object layer's support search on real simulator frames.
+r"""Benchmark: the held-object layer's support search on real simulator frames.
 
 Where the gripper lets go, the layer drops the object onto the surface the two fixed
 views agree on (:func:`ctrl_world_ros.model.composite.held_object.support_height`). This
