@@ -1,4 +1,8 @@
-"""Pinhole geometry with a :class:`CameraCalibration`: rays, the table plane, triangulation.
+"""Pinhole geometry with a :class:`CameraCalibration`: the table plane, the hand-eye pose.
+
+The rays of pixels and their triangulation live with the calibration in
+:mod:`ctrl_world_ros.robot.camera` (``pixel_rays``, ``triangulate``) and are imported here
+for the perception code.
 
 A calibration's pose is the optical frame (x right, y down, z forward) in the robot base
 frame; :func:`ctrl_world_ros.robot.camera.project_points` projects points into it.
@@ -7,24 +11,13 @@ frame; :func:`ctrl_world_ros.robot.camera.project_points` projects points into i
 
 from dataclasses import dataclass
 import math
-from typing import Sequence, Tuple
+from typing import Tuple
 
 import numpy as np
 
 from ctrl_world_ros.policies.base import CameraCalibration
+from ctrl_world_ros.robot.camera import pixel_rays, triangulate  # noqa: F401 (re-exported)
 from ctrl_world_ros.robot.validation import check_range
-
-
-def pixel_rays(calibration: CameraCalibration,
-               pixels: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """Rays of pixels [..., 2] (u, v): origin [3] and unit directions [..., 3], base frame."""
-    pixels = np.asarray(pixels, dtype=np.float64)
-    local = np.stack([(pixels[..., 0] - calibration.cx) / calibration.fx,
-                      (pixels[..., 1] - calibration.cy) / calibration.fy,
-                      np.ones(pixels.shape[:-1])], axis=-1)
-    directions = local @ calibration.pose[:3, :3].T
-    directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
-    return calibration.pose[:3, 3].copy(), directions
 
 
 def backproject_to_plane(calibration: CameraCalibration, pixels: np.ndarray,
@@ -39,34 +32,6 @@ def backproject_to_plane(calibration: CameraCalibration, pixels: np.ndarray,
         scale = (height - origin[2]) / dz
     scale = np.where((np.abs(dz) > 1e-9) & (scale > 0), scale, np.nan)
     return origin + scale[..., None] * directions
-
-
-def triangulate(origins: Sequence[np.ndarray],
-                directions: Sequence[np.ndarray]) -> Tuple[np.ndarray, float]:
-    """Least-squares point [3] nearest to two or more rays, and its RMS distance to them (m).
-
-    Raises:
-        ValueError: fewer than two rays, or (nearly) parallel rays.
-
-    """
-    if len(origins) < 2 or len(origins) != len(directions):
-        raise ValueError(f'need two or more rays, got {len(origins)}')
-    system = np.zeros((3, 3))
-    rhs = np.zeros(3)
-    projectors = []
-    for origin, direction in zip(origins, directions):
-        direction = np.asarray(direction, dtype=np.float64)
-        direction = direction / np.linalg.norm(direction)
-        projector = np.eye(3) - np.outer(direction, direction)
-        projectors.append((projector, np.asarray(origin, dtype=np.float64)))
-        system += projector
-        rhs += projector @ origin
-    if np.linalg.cond(system) > 1e8:
-        raise ValueError('the rays are (nearly) parallel')
-    point = np.linalg.solve(system, rhs)
-    residual = math.sqrt(np.mean([float(np.sum((p @ (point - o)) ** 2))
-                                  for p, o in projectors]))
-    return point, residual
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Pinhole intrinsics and calibration of a view, and projection of base-frame points into it.
+"""Pinhole intrinsics and calibration of a view; projection, pixel rays, triangulation.
 
 A calibrated DROID rig knows, per camera, its intrinsics and where its optical frame sits
 in the robot base frame (exterior cameras: fixed extrinsics; the wrist camera: the flange
@@ -7,7 +7,7 @@ pose times the hand-eye transform). Plain numpy; no simulator, no ROS.
 
 from dataclasses import dataclass, field
 import math
-from typing import Mapping, Tuple
+from typing import Mapping, Sequence, Tuple
 
 import numpy as np
 
@@ -133,6 +133,46 @@ def project_points(calibration: CameraCalibration,
     uv = np.stack([calibration.fx * local[..., 0] / safe + calibration.cx,
                    calibration.fy * local[..., 1] / safe + calibration.cy], axis=-1)
     return uv, depth
+
+
+def pixel_rays(calibration: CameraCalibration,
+               pixels: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Rays of pixels [..., 2] (u, v): origin [3] and unit directions [..., 3], base frame."""
+    pixels = np.asarray(pixels, dtype=np.float64)
+    local = np.stack([(pixels[..., 0] - calibration.cx) / calibration.fx,
+                      (pixels[..., 1] - calibration.cy) / calibration.fy,
+                      np.ones(pixels.shape[:-1])], axis=-1)
+    directions = local @ calibration.pose[:3, :3].T
+    directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
+    return calibration.pose[:3, 3].copy(), directions
+
+
+def triangulate(origins: Sequence[np.ndarray],
+                directions: Sequence[np.ndarray]) -> Tuple[np.ndarray, float]:
+    """Least-squares point [3] nearest to two or more rays, and its RMS distance to them (m).
+
+    Raises:
+        ValueError: fewer than two rays, or (nearly) parallel rays.
+
+    """
+    if len(origins) < 2 or len(origins) != len(directions):
+        raise ValueError(f'need two or more rays, got {len(origins)}')
+    system = np.zeros((3, 3))
+    rhs = np.zeros(3)
+    projectors = []
+    for origin, direction in zip(origins, directions):
+        direction = np.asarray(direction, dtype=np.float64)
+        direction = direction / np.linalg.norm(direction)
+        projector = np.eye(3) - np.outer(direction, direction)
+        projectors.append((projector, np.asarray(origin, dtype=np.float64)))
+        system += projector
+        rhs += projector @ origin
+    if np.linalg.cond(system) > 1e8:
+        raise ValueError('the rays are (nearly) parallel')
+    point = np.linalg.solve(system, rhs)
+    residual = math.sqrt(np.mean([float(np.sum((p @ (point - o)) ** 2))
+                                  for p, o in projectors]))
+    return point, residual
 
 
 @dataclass(frozen=True)

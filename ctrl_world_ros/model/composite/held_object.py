@@ -35,7 +35,8 @@ from typing import Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from ctrl_world_ros.robot.camera import CameraCalibration, project_points
+from ctrl_world_ros.robot.camera import (
+    CameraCalibration, pixel_rays, project_points, triangulate)
 from ctrl_world_ros.robot.description import (
     FINGER_CLOSING_AXIS, FINGER_PAD_HALF_LENGTH, GRIPPER_FINGER_TRAVEL)
 
@@ -243,42 +244,28 @@ def _triangulated(mask: np.ndarray, cameras: Sequence[CameraCalibration],
             centroids.append((camera, np.array([cols.mean(), rows.mean()])))
     if len(centroids) < 2:
         return None, float('inf')
-    centre = _nearest_to_rays(centroids[:2])
-    if centre is None:
+    try:
+        centre, residual = _nearest_to_rays(centroids[:2])
+        spread = 2.0 * residual  # the rays' distance: they miss each other unless one object
+        for index in range(2):
+            for step in ((0.5, 0.0), (0.0, 0.5)):
+                moved = list(centroids[:2])
+                moved[index] = (moved[index][0], moved[index][1] + np.array(step))
+                other, _ = _nearest_to_rays(moved)
+                spread = max(spread, abs(float((other - centre) @ axis)))
+    except ValueError:  # (nearly) parallel rays: no depth
         return None, float('inf')
-    centre, gap = centre
-    spread = gap  # rays that miss each other: the masks are not of one object
-    for index in range(2):
-        for step in ((0.5, 0.0), (0.0, 0.5)):
-            moved = list(centroids[:2])
-            moved[index] = (moved[index][0], moved[index][1] + np.array(step))
-            other = _nearest_to_rays(moved)
-            if other is None:
-                return None, float('inf')
-            spread = max(spread, abs(float((other[0] - centre) @ axis)))
     return centre, spread
 
 
-def _nearest_to_rays(pixels) -> Optional[Tuple[np.ndarray, float]]:
-    """Return the point [3] nearest two rays and their distance there, m.
+def _nearest_to_rays(pixels) -> Tuple[np.ndarray, float]:
+    """Return the point [3] nearest the rays of ``pixels`` ((camera, [2] u, v) each).
 
-    The rays run from two cameras through their pixels (``pixels``: (camera, [2] u, v)
-    twice); None for (nearly) parallel rays.
+    With its RMS distance to them (m; for two rays half their distance there);
+    :func:`~ctrl_world_ros.robot.camera.triangulate` raises ValueError for parallel rays.
     """
-    rays = []
-    for camera, (u, v) in pixels:
-        local = np.array([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, 1.0])
-        direction = camera.pose[:3, :3] @ local
-        rays.append((camera.pose[:3, 3], direction / np.linalg.norm(direction)))
-    (first, d1), (second, d2) = rays
-    cosine = float(d1 @ d2)
-    if abs(cosine) > 0.999:  # (nearly) parallel rays: no depth
-        return None
-    gap = second - first
-    s = (gap @ d1 - cosine * (gap @ d2)) / (1.0 - cosine ** 2)
-    t = (cosine * (gap @ d1) - gap @ d2) / (1.0 - cosine ** 2)
-    on_first, on_second = first + s * d1, second + t * d2
-    return (on_first + on_second) / 2.0, float(np.linalg.norm(on_first - on_second))
+    rays = [pixel_rays(camera, uv) for camera, uv in pixels]
+    return triangulate([origin for origin, _ in rays], [direction for _, direction in rays])
 
 
 def _grown(mask: np.ndarray) -> np.ndarray:
