@@ -7,11 +7,14 @@ per wall second, every episode of the batch counted) and the UNet forwards per c
 A compositing config (``default``) is timed as the imagination engine runs it: one whole
 ``ImaginationEngine.step`` per chunk (adapter, FK, arm masks, background memory, the
 Euler steps) on the arm moving from the shipped simulator start frame with its
-calibration; ``--steps`` sets its Euler steps (default 2).
+calibration; ``--steps`` sets its Euler steps (default 1). Its summary adds the minor
+page faults per chunk (memory the kernel had to map and zero anew: about 10 000 a chunk
+with ``--glibc-default-allocator``, a few hundred with the engine's default).
 
 Examples::
 
     python bench/chunk_latency.py --config default --threads 1
+    python bench/chunk_latency.py --config default --threads 1 --glibc-default-allocator
     python bench/chunk_latency.py --config latent_default --preset fast
     python bench/chunk_latency.py --config svd --preset official --device cuda
 """
@@ -19,6 +22,7 @@ Examples::
 import argparse
 import json
 import platform
+import resource
 import statistics
 import time
 
@@ -56,28 +60,32 @@ def _synchronise(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def composite_chunks(name: str, steps: int, repeats: int) -> dict:
+def composite_chunks(name: str, steps: int, repeats: int, keep_freed_memory: bool) -> dict:
     """Time whole engine steps of a compositing model; return the summary fields."""
     torch.manual_seed(0)
     model = CompositeWorldModel.from_config(name).eval()
     engine = ImaginationEngine(model, load_adapter('tracking'), ForwardKinematics(),
-                               ImaginationConfig(composite_steps=steps))
+                               ImaginationConfig(composite_steps=steps,
+                                                 keep_freed_memory=keep_freed_memory))
     engine.reset(from_episode_bag(SIM_START))
     velocity = np.tile([0.3, 0.2, 0.0, -0.2, 0.0, 0.3, 0.1], (15, 1))
     closing = np.linspace(0.0, 1.0, 15)
     engine.step(velocity, closing)  # warm-up
     times = []
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for index in range(repeats):
         start = time.perf_counter()
         engine.step(velocity * (-1) ** index, closing[::(-1) ** index])
         times.append(time.perf_counter() - start)
+    faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / repeats
     seconds = statistics.median(times)
     return {'config': name, 'family': 'composite', 'steps': steps, 'device': 'cpu',
             'device_name': platform.processor() or platform.machine(),
             'threads': torch.get_num_threads(), 'dtype': 'float32', 'batch': 1,
             'network_forwards_per_chunk': steps,
             'imagined_seconds_per_chunk': 1.0, 'seconds_per_chunk': seconds,
-            'seconds_per_chunk_min': min(times), 'realtime_factor': 1.0 / seconds}
+            'seconds_per_chunk_min': min(times), 'realtime_factor': 1.0 / seconds,
+            'keep_freed_memory': keep_freed_memory, 'minor_page_faults_per_chunk': faults}
 
 
 def main() -> None:
@@ -94,11 +102,15 @@ def main() -> None:
     parser.add_argument('--batch', type=int, default=1, help='episodes per chunk')
     parser.add_argument('--repeats', type=int, default=5)
     parser.add_argument('--threads', type=int, default=None, help='torch CPU threads')
+    parser.add_argument('--glibc-default-allocator', action='store_true',
+                        help='compositing configs: leave the allocator as glibc sets it (the '
+                             'engine keeps freed memory by default; for comparison)')
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.config in composite_config_names():
-        print(json.dumps(composite_chunks(args.config, args.steps or 1, args.repeats)))
+        print(json.dumps(composite_chunks(args.config, args.steps or 1, args.repeats,
+                                          not args.glibc_default_allocator)))
         return
     device = torch.device(args.device)
     config = get_config(args.config)

@@ -17,6 +17,9 @@ the engine keeps the last P commands it executed and the joint positions it repo
 initial observation), and so does ``step_joints`` (its joints come with no commands);
 until P steps have run since then the adapter gets the fewer there are (none in the
 first chunk: it predicts as without a history).
+
+On CPU the engine keeps freed heap memory in the process (``keep_freed_memory``), so a
+chunk reuses the previous chunk's large buffers instead of page-faulting them anew.
 """
 
 from dataclasses import dataclass, field
@@ -35,6 +38,7 @@ from ctrl_world_ros.robot.adapters.base import (AdapterHistory, HistoryBuffer,
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
 from ctrl_world_ros.rollout.chunking import ChunkConfig, frame_schedule, pad_chunk
 from ctrl_world_ros.rollout.composite_predictor import CompositePredictor
+from ctrl_world_ros.rollout.cpu_allocator import keep_freed_memory
 from ctrl_world_ros.rollout.history import HistoryConfig, select_history
 from ctrl_world_ros.rollout.initial_observation import InitialObservation
 from ctrl_world_ros.rollout.memory import FrameMemory, MemoryEntry
@@ -54,6 +58,9 @@ class ImaginationConfig:
         memory_capacity: frames kept for history selection (the first is pinned).
         composite_steps: Euler steps per chunk of a compositing model (its sampler; the
             latent models use ``sampler``).
+        keep_freed_memory: on CPU, keep freed heap memory in the process so each chunk
+            reuses the last one's buffers (:mod:`ctrl_world_ros.rollout.cpu_allocator`;
+            process-wide, faster, a higher resident size between chunks).
 
     """
 
@@ -64,6 +71,7 @@ class ImaginationConfig:
     frame_fill: str = 'hold'
     memory_capacity: int = 512
     composite_steps: int = 1
+    keep_freed_memory: bool = True
 
     def __post_init__(self):
         if self.memory_capacity < 2:
@@ -131,6 +139,8 @@ class ImaginationEngine:
                  config: ImaginationConfig = None):
         config = config or ImaginationConfig()
         model_config = model.config
+        if config.keep_freed_memory and next(model.parameters()).device.type == 'cpu':
+            keep_freed_memory()
         self._composite = (CompositePredictor(model, config.composite_steps,
                                               kinematics.description)
                            if isinstance(model, CompositeWorldModel) else None)
