@@ -4,12 +4,15 @@ Where the gripper lets go, the layer drops the object onto the surface the two f
 views agree on (:func:`ctrl_world_ros.model.composite.held_object.support_height`). This
 scores that search where the truth is known: for every simulator episode's first frame
 (scaled to the model's view size, with its rig calibration) it searches above the bowl's
-centre (true surface: the bowl's floor, 1 cm) and above every block on the table (true
-surface: the block's top) up to ``--highest`` m, or with ``--clearance C`` from where the
-scripted expert lets an object go (its bottom C above a block's top, or above the bowl's
-rim by 1 cm + C), and compares with the simulator's object state (used for scoring
-only). Prints one JSON line per surface and a last one with the summary: how many were
-found within ``--tolerance`` m, the mean absolute error, by kind (bowl, block).
+centre (true surface: the bowl's floor, 1 cm), above every block on the table (true
+surface: the block's top), above the towel's centre (its top) and above the table 6 cm
+beside each block, clear of the other objects (the table: a neighbour must not be taken
+for a support) up to ``--highest`` m, or with ``--clearance C`` from where the scripted
+expert lets an object go (its bottom C above the surface, or above the bowl's rim by
+1 cm + C; a negative C: the object's bottom estimated below it), and compares with the
+simulator's object state (used for scoring only). Prints one JSON line per surface and a
+last one with the summary: how many were found within ``--tolerance`` m, the mean
+absolute error, by kind (bowl, block, towel, table).
 
 Example::
 
@@ -20,6 +23,7 @@ Example::
 
 import argparse
 import json
+from typing import Optional
 
 import cv2
 import numpy as np
@@ -39,16 +43,45 @@ PARKED_BELOW = -0.1
 """Objects a task does not use are parked under the table (z below this, m)."""
 
 
+TOWEL_TOP = 0.004
+"""Height of the simulator towel's top above the table, m (``sim/scene.py``)."""
+
+BESIDE = 0.06
+"""How far from a block (m) the table beside it is searched: the footprint's middle
+(half the object's width across) then lies clear of the block."""
+
+CLEAR = 0.05
+"""How far (m) the table point beside a block must be from every other object's centre."""
+
+
+def _table_beside(xy: np.ndarray, others: np.ndarray) -> Optional[np.ndarray]:
+    """Return a table point [2] :data:`BESIDE` from ``xy`` clear of ``others`` [N, 2]."""
+    for angle in np.linspace(0.0, 2 * np.pi, 8, endpoint=False):
+        point = xy + BESIDE * np.array([np.cos(angle), np.sin(angle)])
+        if not len(others) or np.linalg.norm(others - point, axis=1).min() >= CLEAR:
+            return point
+    return None
+
+
 def surfaces(env: DroidSimEnv):
-    """Yield (name, kind, xy [2], true surface height m, object width m) of the scene."""
-    for name, pose in env.state().objects.items():
-        pose = np.asarray(pose, np.float64)
-        if name == 'towel' or pose[2] < PARKED_BELOW:
-            continue
-        if name == 'bowl':
+    """Yield (name, kind, xy [2], true surface height m, object width m) of the scene.
+
+    Kinds: ``bowl`` (its floor), ``block`` (its top), ``towel`` (its top), ``table`` (the
+    table beside a block: a block near the footprint must not be taken for a support).
+    """
+    objects = {name: np.asarray(pose, np.float64)
+               for name, pose in env.state().objects.items() if pose[2] >= PARKED_BELOW}
+    centres = {name: pose[:2] for name, pose in objects.items() if name != 'towel'}
+    for name, pose in objects.items():
+        if name == 'towel':
+            yield name, 'towel', pose[:2], TOWEL_TOP, 0.045
+        elif name == 'bowl':
             yield name, 'bowl', pose[:2], BOWL_FLOOR, 0.045
         else:
             yield name, 'block', pose[:2], 2.0 * pose[2], 0.045
+            point = _table_beside(pose[:2], np.array(list(centres.values())))
+            if point is not None:
+                yield f'table beside {name}', 'table', point, 0.0, 0.045
 
 
 def main() -> None:
@@ -83,7 +116,7 @@ def main() -> None:
                 highest = args.highest
                 if args.clearance is not None:
                     put_on = BOWL_RIM + 0.01 if kind == 'bowl' else truth
-                    highest = put_on + args.clearance
+                    highest = max(put_on + args.clearance, 0.0)
                 found = support_height(views, valid, rig.cameras, rig.on_flange, xy,
                                        highest, size)
                 row = {'task': task, 'seed': seed, 'object': name, 'kind': kind,
@@ -92,7 +125,7 @@ def main() -> None:
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     summary = {'surfaces': len(rows), 'tolerance_m': args.tolerance}
-    for kind in ('bowl', 'block', 'all'):
+    for kind in ('bowl', 'block', 'towel', 'table', 'all'):
         chosen = [row for row in rows if kind in ('all', row['kind'])]
         errors = np.abs([row['error_m'] for row in chosen])
         summary[kind] = {'count': len(chosen),

@@ -188,6 +188,10 @@ def test_a_block_let_go_just_above_another_lands_on_its_top(scene):
     # let go with its bottom 1.2 cm above the box: it lands on the top, not the table
     landed = support_height(memory, valid, cameras, rig.on_flange, xy, edge + 0.012, size)
     assert abs(landed - edge) <= SUPPORT_STEP + 1e-9
+    # its bottom estimated from the grasp a few mm below the top: it still lands there,
+    # no higher than it was let go
+    landed = support_height(memory, valid, cameras, rig.on_flange, xy, edge - 0.004, size)
+    assert edge - 0.004 - SUPPORT_STEP - 1e-9 <= landed <= edge - 0.004
     # let go high above it, the search keeps to the lowest surface the views agree on
     assert support_height(memory, valid, cameras, rig.on_flange, xy, 0.15, size) < edge
 

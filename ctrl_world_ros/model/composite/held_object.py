@@ -20,8 +20,8 @@ change gate. Here the robot's own knowledge moves it:
   the flange shows a cube of the object's size and median colour at the grasp point;
 * at the release: it falls straight down onto the surface below (:func:`support_height`:
   the lowest height at which the two fixed views agree on the colours over the middle of
-  its footprint, the table or a bowl's floor; or, just below the object let go, the top
-  of a solid whose faces the views see differently, a block it is stacked on), the
+  its footprint, the table or a bowl's floor; or, near the object let go, the top of a
+  solid whose faces the views see differently, a block it is stacked on), the
   background memory takes it there, and the later frames show it there in front of all
   but the arm until the next grasp.
 
@@ -79,8 +79,18 @@ SUPPORT_MARGIN = 5.0
 """How much more (mean RGB distance, 0-255 scale) the two fixed views may disagree at a
 lower height than at the height they agree on best, for the lower one to be the surface."""
 
-TOP_WINDOW = 0.015
+TOP_WINDOW = 0.03
 """How far below the object let go (m) the top of a solid under it is looked for."""
+
+TOP_ABOVE = 0.015
+"""How far above the object's estimated bottom (m) the top of a solid under it is looked
+for: the bottom comes from the grasp (the grasp point's height then), which may sit a few
+millimetres low, and a top at the bottom itself must be a minimum inside the range."""
+
+TOP_TIE = 2.0
+"""Disagreement (mean RGB distance) within which heights tie as a solid's top: on a block
+of one colour the views see its top face from a few heights below and above the top
+alike, and the top is taken in the middle of that run."""
 
 TOP_MARGIN = 20.0
 """How much more (mean RGB distance) the views may disagree on a solid's top than at the
@@ -288,15 +298,18 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     object (a block under the hand) the views see its different faces; on its top, on a
     bowl's floor, on the table they see the same points. The surface is the lowest height
     whose disagreement is within :data:`SUPPORT_MARGIN` of the least (the table, a bowl's
-    floor), unless a solid's top lies just below the object let go: the best-agreeing
-    height within :data:`TOP_WINDOW` of ``highest``, above the lowest one and below
-    ``highest`` (a minimum, not a disagreement still falling at the object), within
-    :data:`TOP_MARGIN` of the least, with a disagreement at least :data:`TOP_PEAK` higher
-    somewhere between the two (the solid's inside), and seen in both views on something
-    other than what surrounds the footprint (:func:`_seen_on_an_object`). The sides of
-    a plain block look alike in both views at table height, so without that test a block
-    stacked on it would sink to the table. 0 when fewer than two fixed views see the
-    footprint.
+    floor), unless a solid's top lies near the object let go: the best-agreeing height
+    (the middle of the run of heights within :data:`TOP_TIE` of it) from
+    :data:`TOP_WINDOW` below ``highest`` to :data:`TOP_ABOVE` above it (the bottom
+    estimated from the grasp can sit at or just below the top), above the lowest one and
+    below the search's end (a minimum, not a disagreement still falling there), within
+    :data:`TOP_MARGIN` of the least (up to ``highest``), with a disagreement at least
+    :data:`TOP_PEAK` higher somewhere between the two (the solid's inside), and seen in
+    both views on something other than what surrounds the footprint
+    (:func:`_seen_on_an_object`); never above ``highest`` (a let-go object does not rise).
+    The sides of a plain block look alike in both views at table height, so without that
+    test a block stacked on it would sink to the table. 0 when fewer than two fixed views
+    see the footprint.
 
     Args:
         memory: [V, H, W, 3] uint8 the background memory.
@@ -304,7 +317,8 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
         cameras: each view's calibration (model size).
         on_flange: per view, whether its camera rides on the flange.
         xy: [2] the point in the base frame, m.
-        highest: the highest surface to consider, m (where the object's bottom is).
+        highest: where the object's bottom is, m: the highest table or floor to
+            consider (a solid's top may lie up to :data:`TOP_ABOVE` above it).
         size: the object's width, m.
 
     """
@@ -315,7 +329,8 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     offsets = np.linspace(-size / 4.0, size / 4.0, 5)
     grid = np.stack(np.meshgrid(offsets, offsets), axis=-1).reshape(-1, 2) + np.asarray(
         xy, np.float64)[:2]
-    levels = np.arange(0.0, max(float(highest), 0.0) + 1e-9, SUPPORT_STEP)
+    reach = max(float(highest), 0.0)
+    levels = np.arange(0.0, reach + TOP_ABOVE + 1e-9, SUPPORT_STEP)
     disagreement, pixels = [], []
     for level in levels:
         points = np.concatenate([grid, np.full((len(grid), 1), level)], axis=1)
@@ -332,18 +347,27 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
         disagreement.append(float(np.linalg.norm(colours[0] - colours[1], axis=-1)[
             seen].mean()) if seen.sum() >= len(grid) // 2 else np.inf)
     disagreement = np.asarray(disagreement)
-    if not np.isfinite(disagreement).any():
+    below = int(np.searchsorted(levels, reach + 1e-9))  # the levels up to the object
+    if not np.isfinite(disagreement[:below]).any():
         return 0.0
-    least = disagreement.min()
-    lowest = int(np.argmax(disagreement <= least + SUPPORT_MARGIN))
-    start = int(np.searchsorted(levels, levels[-1] - TOP_WINDOW - 1e-9))
-    top = start + int(np.argmin(disagreement[start:]))
+    least = disagreement[:below].min()
+    lowest = int(np.argmax(disagreement[:below] <= least + SUPPORT_MARGIN))
+    start = int(np.searchsorted(levels, reach - TOP_WINDOW - 1e-9))
+    window = disagreement[start:]
+    best = int(np.argmin(window))
+    tied = window <= window[best] + TOP_TIE
+    first, last = best, best
+    while first > 0 and tied[first - 1]:
+        first -= 1
+    while last < len(window) - 1 and tied[last + 1]:
+        last += 1
+    top = start + (first + last) // 2  # the middle of the run of heights tied with the best
     if lowest < top < len(levels) - 1 and disagreement[top] <= least + TOP_MARGIN and \
             disagreement[lowest:top].max() >= disagreement[top] + TOP_PEAK and all(
                 _seen_on_an_object(memory[view], cameras[view], pixels[top][index],
                                    np.append(np.asarray(xy, np.float64)[:2], levels[top]), size)
                 for index, view in enumerate(views)):
-        return float(levels[top])
+        return min(float(levels[top]), reach)  # an object let go does not rise
     return float(levels[lowest])
 
 
