@@ -1,7 +1,7 @@
 r"""Benchmark: the held-object layer's support search on real simulator frames.
 
 Where the gripper lets go, the layer drops the object onto the surface the two fixed
-views agree on (:func:`ctrl_world_ros.model.composite.held_object.support_height`). This
+views agree on (:func:`ctrl_world_ros.model.composite.support.support_height`). This
 scores that search where the truth is known: for every simulator episode's first frame
 (scaled to the model's view size, with its rig calibration) it searches above the bowl's
 centre (true surface: the bowl's floor, 1 cm), above every block on the table (true
@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from ctrl_world_ros.model.composite.config import get_composite_config
-from ctrl_world_ros.model.composite.held_object import support_height
+from ctrl_world_ros.model.composite.support import support_height
 from ctrl_world_ros.sim.env import DroidSimConfig, DroidSimEnv
 from ctrl_world_ros.sim.vocabulary import SceneSpec
 

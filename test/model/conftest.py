@@ -8,6 +8,7 @@ import torch
 from ctrl_world_ros.model.composite.config import get_composite_config
 from ctrl_world_ros.model.composite.model import CompositeWorldModel
 from ctrl_world_ros.model.shipped import SIM_START
+from ctrl_world_ros.robot.arm_geometry import ArmRenderer
 from ctrl_world_ros.rollout.initial_observation import from_episode_bag
 
 
@@ -39,3 +40,12 @@ def tiny_model():
         return CompositeWorldModel(replace(get_composite_config('composite_tiny'),
                                            **fields)).eval()
     return build
+
+
+@pytest.fixture(scope='module')
+def scene():
+    """Return (rig, grasp point, flange pose) of the start frame's arm at the model size."""
+    start = from_episode_bag(SIM_START).resized(96, 160)
+    renderer = ArmRenderer()
+    flange = renderer.link_poses(start.joint_position[None])[0][renderer.flange_index]
+    return start.calibration, renderer.tcp_point(flange), flange

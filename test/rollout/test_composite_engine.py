@@ -114,7 +114,7 @@ def test_the_memory_under_the_grasp_point_follows_the_gripper(engine, start, gra
 def test_a_held_object_leaves_with_the_hand_and_stays_where_it_is_let_go(start):
     from dataclasses import replace
     from ctrl_world_ros.model.composite.config import get_composite_config
-    from ctrl_world_ros.model.composite.held_object import support_height
+    from ctrl_world_ros.model.composite.support import support_height
     from ctrl_world_ros.robot.arm_geometry import ArmRenderer
     from ctrl_world_ros.robot.camera import project_points
     from ctrl_world_ros.rollout.composite_predictor import CompositePredictor

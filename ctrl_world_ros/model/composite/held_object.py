@@ -11,14 +11,16 @@ change gate. Here the robot's own knowledge moves it:
   point's projection and nearer their median colour than the background's, are the
   object (none: the grasp missed, nothing is held). Given the flange pose (the model
   config's ``grasp_fit``), it is held only if it fits between the open fingers
-  (:func:`fits_between_fingers`, its centre triangulated from the two fixed views, where
-  they place it to :data:`FIT_PRECISION`): where a finger comes down on it, the real
-  gripper closes on nothing and it stays (a flange camera sees it stay). Closing fingers
-  push what they hold to their middle, so it is then carried centred between them;
+  (:mod:`~ctrl_world_ros.model.composite.grasp_fit`: its centre triangulated from the two
+  fixed views, where they place it to :data:`FIT_PRECISION`): where a finger comes down
+  on it, the real gripper closes on nothing and it stays (a flange camera sees it stay).
+  Closing fingers push what they hold to their middle, so it is then carried centred
+  between them;
 * while it is held (:meth:`HeldObjectLayer.draw`): a fixed view shows it moved with the
   grasp point's projection, and where it was the background takes its place; a camera on
   the flange shows a cube of the object's size and median colour at the grasp point;
-* at the release: it falls straight down onto the surface below (:func:`support_height`:
+* at the release: it falls straight down onto the surface below
+  (:func:`~ctrl_world_ros.model.composite.support.support_height`:
   the lowest height at which the two fixed views agree on the colours over the middle of
   its footprint, the table or a bowl's floor; or, near the object let go, the top of a
   solid whose faces the views see differently, a block it is stacked on), the
@@ -35,10 +37,9 @@ from typing import Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from ctrl_world_ros.robot.camera import (
-    CameraCalibration, pixel_rays, project_points, triangulate)
-from ctrl_world_ros.robot.description import (
-    FINGER_CLOSING_AXIS, FINGER_PAD_HALF_LENGTH, GRIPPER_FINGER_TRAVEL)
+from ctrl_world_ros.model.composite.grasp_fit import fits_between_fingers, triangulated_centre
+from ctrl_world_ros.robot.camera import CameraCalibration, project_points
+from ctrl_world_ros.robot.description import FINGER_CLOSING_AXIS, GRIPPER_FINGER_TRAVEL
 
 SEARCH_RADIUS = 0.035
 """Radius around the grasp point where the held object is looked for, m."""
@@ -62,43 +63,10 @@ MIN_PIXELS = 3
 SIZE_RANGE = (0.015, 0.08)
 """Bounds of the object's estimated edge, m."""
 
-FINGER_SLIP = 0.003
-"""How far (m) a finger may come down on an object's edge and still push it between the
-fingers (chosen on the simulator's grasps of selection seeds: from 2 mm on, none of the
-67 it held is judged missed from the images)."""
-
 FIT_PRECISION = 0.01
 """How precisely (m: the rays' distance, and along the fingers' closing axis) the two fixed
 views must place an object, within :data:`SEARCH_RADIUS` of the grasp point along the
 approach, for the grasp to be judged by whether it fits between the fingers (else it is)."""
-
-SUPPORT_STEP = 0.005
-"""Height step of the search for the surface a let-go object lands on, m."""
-
-SUPPORT_MARGIN = 5.0
-"""How much more (mean RGB distance, 0-255 scale) the two fixed views may disagree at a
-lower height than at the height they agree on best, for the lower one to be the surface."""
-
-TOP_WINDOW = 0.03
-"""How far below the object let go (m) the top of a solid under it is looked for."""
-
-TOP_ABOVE = 0.015
-"""How far above the object's estimated bottom (m) the top of a solid under it is looked
-for: the bottom comes from the grasp (the grasp point's height then), which may sit a few
-millimetres low, and a top at the bottom itself must be a minimum inside the range."""
-
-TOP_TIE = 2.0
-"""Disagreement (mean RGB distance) within which heights tie as a solid's top: on a block
-of one colour the views see its top face from a few heights below and above the top
-alike, and the top is taken in the middle of that run."""
-
-TOP_MARGIN = 20.0
-"""How much more (mean RGB distance) the views may disagree on a solid's top than at the
-height they agree on best."""
-
-TOP_PEAK = 10.0
-"""How much more (mean RGB distance) the views must disagree somewhere between the lowest
-surface and a solid's top (inside the solid they see different faces) than on the top."""
 
 
 @dataclass(frozen=True)
@@ -126,7 +94,8 @@ class HeldObject:
     grasped: bool = True
 
 
-def _disk(shape: Tuple[int, int], centre: np.ndarray, radius: float) -> np.ndarray:
+def disk(shape: Tuple[int, int], centre: np.ndarray, radius: float) -> np.ndarray:
+    """Return [H, W] bool: the pixels within ``radius`` of ``centre`` (u, v)."""
     rows, cols = np.ogrid[0:shape[0], 0:shape[1]]
     return (cols - centre[0]) ** 2 + (rows - centre[1]) ** 2 <= radius ** 2
 
@@ -174,8 +143,8 @@ def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
         anchor[view], depth = project_points(camera, grasp_point)
         depth = max(float(depth), 1e-3)
         radius = camera.fx * SEARCH_RADIUS / depth
-        seeds = _disk((height, width), anchor[view], radius) & memory_valid[view]
-        region = _disk((height, width), anchor[view], EXTENT * radius) & memory_valid[view]
+        seeds = disk((height, width), anchor[view], radius) & memory_valid[view]
+        region = disk((height, width), anchor[view], EXTENT * radius) & memory_valid[view]
         if seeds.sum() < MIN_PIXELS:
             continue
         background = cv2.inpaint(memory[view], region.astype(np.uint8), 3, cv2.INPAINT_TELEA)
@@ -204,7 +173,7 @@ def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
     if flange is not None:
         flange = np.asarray(flange, np.float64)
         closing = flange[:3, :3] @ np.asarray(FINGER_CLOSING_AXIS, np.float64)
-        centre, spread = _triangulated(mask, cameras, on_flange, closing)
+        centre, spread = triangulated_centre(mask, cameras, on_flange, closing)
         if centre is not None and spread <= FIT_PRECISION and abs(
                 float((centre - grasp_point) @ flange[:3, 2])) <= SEARCH_RADIUS:
             edge = float(np.median(edges))
@@ -221,172 +190,12 @@ def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
     return HeldObject(pixels, mask, anchor, float(grasp_point[2]), colour, size), cleared
 
 
-def fits_between_fingers(offset: np.ndarray, closing_axis: np.ndarray, pad_axis: np.ndarray,
-                         edge: float, half_opening: float) -> bool:
-    """Whether an object of ``edge`` m at ``offset`` [3] m from the grasp point is grasped.
-
-    The open fingers stand ``half_opening`` m either side of the grasp point along the
-    unit ``closing_axis`` [3]; their pads reach :data:`FINGER_PAD_HALF_LENGTH` either side
-    along the unit ``pad_axis`` [3]. The object is grasped when it lies between the
-    fingers (a finger coming down on it stops on its top; by :data:`FINGER_SLIP` on its
-    edge, it pushes it in) and some of it faces the pads.
-    """
-    along = abs(float(np.dot(offset, closing_axis)))
-    across = abs(float(np.dot(offset, pad_axis)))
-    return along + edge / 2.0 <= half_opening + FINGER_SLIP and \
-        across <= edge / 2.0 + FINGER_PAD_HALF_LENGTH
-
-
-def _triangulated(mask: np.ndarray, cameras: Sequence[CameraCalibration],
-                  on_flange: Sequence[bool], axis: np.ndarray
-                  ) -> Tuple[Optional[np.ndarray], float]:
-    """Return the object's centre [3] (m, base frame) from the first two fixed views.
-
-    The point nearest the rays through ``mask`` [V, H, W]'s centroids, and how precise it
-    is (m): the larger of the rays' distance there and how far along the unit ``axis``
-    [3] it moves when a centroid moves by half a pixel; (None, inf) unless two fixed
-    views show the object.
-    """
-    centroids = []
-    for view, camera in enumerate(cameras):
-        if not on_flange[view] and mask[view].any():
-            rows, cols = np.nonzero(mask[view])
-            centroids.append((camera, np.array([cols.mean(), rows.mean()])))
-    if len(centroids) < 2:
-        return None, float('inf')
-    try:
-        centre, residual = _nearest_to_rays(centroids[:2])
-        spread = 2.0 * residual  # the rays' distance: they miss each other unless one object
-        for index in range(2):
-            for step in ((0.5, 0.0), (0.0, 0.5)):
-                moved = list(centroids[:2])
-                moved[index] = (moved[index][0], moved[index][1] + np.array(step))
-                other, _ = _nearest_to_rays(moved)
-                spread = max(spread, abs(float((other - centre) @ axis)))
-    except ValueError:  # (nearly) parallel rays: no depth
-        return None, float('inf')
-    return centre, spread
-
-
-def _nearest_to_rays(pixels) -> Tuple[np.ndarray, float]:
-    """Return the point [3] nearest the rays of ``pixels`` ((camera, [2] u, v) each).
-
-    With its RMS distance to them (m; for two rays half their distance there);
-    :func:`~ctrl_world_ros.robot.camera.triangulate` raises ValueError for parallel rays.
-    """
-    rays = [pixel_rays(camera, uv) for camera, uv in pixels]
-    return triangulate([origin for origin, _ in rays], [direction for _, direction in rays])
-
-
 def _grown(mask: np.ndarray) -> np.ndarray:
     """Return ``mask`` [..., H, W] bool grown by one pixel (8-neighbourhood)."""
     kernel = np.ones((3, 3), np.uint8)
     if mask.ndim == 2:
         return cv2.dilate(mask.astype(np.uint8), kernel) > 0
     return np.stack([_grown(m) for m in mask])
-
-
-def support_height(memory: np.ndarray, memory_valid: np.ndarray,
-                   cameras: Sequence[CameraCalibration], on_flange: Sequence[bool],
-                   xy: np.ndarray, highest: float, size: float) -> float:
-    """Return the height of the surface below ``xy`` that a let-go object lands on, m.
-
-    A surface is where the first two fixed views agree: at each height from the table (0)
-    up to ``highest`` (step :data:`SUPPORT_STEP`), a 5 x 5 grid of points over the middle
-    of the object's footprint (``size`` / 2 across) is projected into both views, and the
-    background memory's colours there are compared (mean RGB distance). Inside a solid
-    object (a block under the hand) the views see its different faces; on its top, on a
-    bowl's floor, on the table they see the same points. The surface is the lowest height
-    whose disagreement is within :data:`SUPPORT_MARGIN` of the least (the table, a bowl's
-    floor), unless a solid's top lies near the object let go: the best-agreeing height
-    (the middle of the run of heights within :data:`TOP_TIE` of it) from
-    :data:`TOP_WINDOW` below ``highest`` to :data:`TOP_ABOVE` above it (the bottom
-    estimated from the grasp can sit at or just below the top), above the lowest one and
-    below the search's end (a minimum, not a disagreement still falling there), within
-    :data:`TOP_MARGIN` of the least (up to ``highest``), with a disagreement at least
-    :data:`TOP_PEAK` higher somewhere between the two (the solid's inside), and seen in
-    both views on something other than what surrounds the footprint
-    (:func:`_seen_on_an_object`); never above ``highest`` (a let-go object does not rise).
-    The sides of a plain block look alike in both views at table height, so without that
-    test a block stacked on it would sink to the table. 0 when fewer than two fixed views
-    see the footprint.
-
-    Args:
-        memory: [V, H, W, 3] uint8 the background memory.
-        memory_valid: [V, H, W] bool where it holds a pixel.
-        cameras: each view's calibration (model size).
-        on_flange: per view, whether its camera rides on the flange.
-        xy: [2] the point in the base frame, m.
-        highest: where the object's bottom is, m: the highest table or floor to
-            consider (a solid's top may lie up to :data:`TOP_ABOVE` above it).
-        size: the object's width, m.
-
-    """
-    views = [view for view in range(len(cameras)) if not on_flange[view]][:2]
-    if len(views) < 2:
-        return 0.0
-    height, width = memory.shape[1:3]
-    offsets = np.linspace(-size / 4.0, size / 4.0, 5)
-    grid = np.stack(np.meshgrid(offsets, offsets), axis=-1).reshape(-1, 2) + np.asarray(
-        xy, np.float64)[:2]
-    reach = max(float(highest), 0.0)
-    levels = np.arange(0.0, reach + TOP_ABOVE + 1e-9, SUPPORT_STEP)
-    disagreement, pixels = [], []
-    for level in levels:
-        points = np.concatenate([grid, np.full((len(grid), 1), level)], axis=1)
-        colours, seen, level_pixels = [], np.ones(len(grid), bool), []
-        for view in views:
-            uv = np.round(project_points(cameras[view], points)[0]).astype(int)
-            inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (
-                uv[:, 1] < height)
-            uv = np.clip(uv, 0, [width - 1, height - 1])
-            seen &= inside & memory_valid[view][uv[:, 1], uv[:, 0]]
-            colours.append(memory[view][uv[:, 1], uv[:, 0]].astype(np.float32))
-            level_pixels.append(uv)
-        pixels.append(level_pixels)
-        disagreement.append(float(np.linalg.norm(colours[0] - colours[1], axis=-1)[
-            seen].mean()) if seen.sum() >= len(grid) // 2 else np.inf)
-    disagreement = np.asarray(disagreement)
-    below = int(np.searchsorted(levels, reach + 1e-9))  # the levels up to the object
-    if not np.isfinite(disagreement[:below]).any():
-        return 0.0
-    least = disagreement[:below].min()
-    lowest = int(np.argmax(disagreement[:below] <= least + SUPPORT_MARGIN))
-    start = int(np.searchsorted(levels, reach - TOP_WINDOW - 1e-9))
-    window = disagreement[start:]
-    best = int(np.argmin(window))
-    tied = window <= window[best] + TOP_TIE
-    first, last = best, best
-    while first > 0 and tied[first - 1]:
-        first -= 1
-    while last < len(window) - 1 and tied[last + 1]:
-        last += 1
-    top = start + (first + last) // 2  # the middle of the run of heights tied with the best
-    if lowest < top < len(levels) - 1 and disagreement[top] <= least + TOP_MARGIN and \
-            disagreement[lowest:top].max() >= disagreement[top] + TOP_PEAK and all(
-                _seen_on_an_object(memory[view], cameras[view], pixels[top][index],
-                                   np.append(np.asarray(xy, np.float64)[:2], levels[top]), size)
-                for index, view in enumerate(views)):
-        return min(float(levels[top]), reach)  # an object let go does not rise
-    return float(levels[lowest])
-
-
-def _seen_on_an_object(image: np.ndarray, camera: CameraCalibration, uv: np.ndarray,
-                       point: np.ndarray, size: float) -> bool:
-    """Whether the pixels ``uv`` [N, 2] of ``image`` [H, W, 3] show an object, not the table.
-
-    Their median distance from the image inpainted over a disk about ``point``'s
-    projection (radius :data:`EXTENT` times ``size`` m at its depth) exceeds
-    :data:`COLOUR_THRESHOLD`, as an object's pixels do in :func:`find_held_object`.
-    """
-    height, width = image.shape[:2]
-    centre, depth = project_points(camera, point)
-    radius = EXTENT * camera.fx * size / max(float(depth), 1e-3)
-    region = _disk((height, width), centre, radius)
-    background = cv2.inpaint(image, region.astype(np.uint8), 3, cv2.INPAINT_TELEA)
-    distance = np.linalg.norm(image[uv[:, 1], uv[:, 0]].astype(np.float32)
-                              - background[uv[:, 1], uv[:, 0]].astype(np.float32), axis=-1)
-    return bool(np.median(distance) > COLOUR_THRESHOLD)
 
 
 def _of_colour(image: np.ndarray, colour: np.ndarray) -> np.ndarray:
@@ -507,7 +316,7 @@ class HeldObjectLayer:
                 frame to this one (None: none).
             surface: the height of the surface a let-go object lands on, m (the grasp
                 point then rests ``rest_height`` above it: the object was grasped from the
-                table; :func:`support_height`).
+                table; :func:`~ctrl_world_ros.model.composite.support.support_height`).
 
         """
         held = self._held

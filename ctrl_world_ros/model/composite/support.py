@@ -1,0 +1,148 @@
+"""Where an object the gripper lets go comes to rest: the surface the fixed views agree on.
+
+:func:`support_height` searches the heights below the object for the surface two fixed
+views see alike (the table, a bowl's floor, the top of a block it is stacked on), from the
+background memory and the rig calibration only. Used by the held-object layer at the
+release (:mod:`~ctrl_world_ros.model.composite.held_object`); scored on simulator frames
+by ``bench/support_search.py``. Plain numpy + OpenCV.
+"""
+
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from ctrl_world_ros.model.composite.held_object import COLOUR_THRESHOLD, disk, EXTENT
+from ctrl_world_ros.robot.camera import CameraCalibration, project_points
+
+SUPPORT_STEP = 0.005
+"""Height step of the search for the surface a let-go object lands on, m."""
+
+SUPPORT_MARGIN = 5.0
+"""How much more (mean RGB distance, 0-255 scale) the two fixed views may disagree at a
+lower height than at the height they agree on best, for the lower one to be the surface."""
+
+TOP_WINDOW = 0.03
+"""How far below the object let go (m) the top of a solid under it is looked for."""
+
+TOP_ABOVE = 0.015
+"""How far above the object's estimated bottom (m) the top of a solid under it is looked
+for: the bottom comes from the grasp (the grasp point's height then), which may sit a few
+millimetres low, and a top at the bottom itself must be a minimum inside the range."""
+
+TOP_TIE = 2.0
+"""Disagreement (mean RGB distance) within which heights tie as a solid's top: on a block
+of one colour the views see its top face from a few heights below and above the top
+alike, and the top is taken in the middle of that run."""
+
+TOP_MARGIN = 20.0
+"""How much more (mean RGB distance) the views may disagree on a solid's top than at the
+height they agree on best."""
+
+TOP_PEAK = 10.0
+"""How much more (mean RGB distance) the views must disagree somewhere between the lowest
+surface and a solid's top (inside the solid they see different faces) than on the top."""
+
+
+def support_height(memory: np.ndarray, memory_valid: np.ndarray,
+                   cameras: Sequence[CameraCalibration], on_flange: Sequence[bool],
+                   xy: np.ndarray, highest: float, size: float) -> float:
+    """Return the height of the surface below ``xy`` that a let-go object lands on, m.
+
+    A surface is where the first two fixed views agree: at each height from the table (0)
+    up to ``highest`` (step :data:`SUPPORT_STEP`), a 5 x 5 grid of points over the middle
+    of the object's footprint (``size`` / 2 across) is projected into both views, and the
+    background memory's colours there are compared (mean RGB distance). Inside a solid
+    object (a block under the hand) the views see its different faces; on its top, on a
+    bowl's floor, on the table they see the same points. The surface is the lowest height
+    whose disagreement is within :data:`SUPPORT_MARGIN` of the least (the table, a bowl's
+    floor), unless a solid's top lies near the object let go: the best-agreeing height
+    (the middle of the run of heights within :data:`TOP_TIE` of it) from
+    :data:`TOP_WINDOW` below ``highest`` to :data:`TOP_ABOVE` above it (the bottom
+    estimated from the grasp can sit at or just below the top), above the lowest one and
+    below the search's end (a minimum, not a disagreement still falling there), within
+    :data:`TOP_MARGIN` of the least (up to ``highest``), with a disagreement at least
+    :data:`TOP_PEAK` higher somewhere between the two (the solid's inside), and seen in
+    both views on something other than what surrounds the footprint
+    (:func:`_seen_on_an_object`); never above ``highest`` (a let-go object does not rise).
+    The sides of a plain block look alike in both views at table height, so without that
+    test a block stacked on it would sink to the table. 0 when fewer than two fixed views
+    see the footprint.
+
+    Args:
+        memory: [V, H, W, 3] uint8 the background memory.
+        memory_valid: [V, H, W] bool where it holds a pixel.
+        cameras: each view's calibration (model size).
+        on_flange: per view, whether its camera rides on the flange.
+        xy: [2] the point in the base frame, m.
+        highest: where the object's bottom is, m: the highest table or floor to
+            consider (a solid's top may lie up to :data:`TOP_ABOVE` above it).
+        size: the object's width, m.
+
+    """
+    views = [view for view in range(len(cameras)) if not on_flange[view]][:2]
+    if len(views) < 2:
+        return 0.0
+    height, width = memory.shape[1:3]
+    offsets = np.linspace(-size / 4.0, size / 4.0, 5)
+    grid = np.stack(np.meshgrid(offsets, offsets), axis=-1).reshape(-1, 2) + np.asarray(
+        xy, np.float64)[:2]
+    reach = max(float(highest), 0.0)
+    levels = np.arange(0.0, reach + TOP_ABOVE + 1e-9, SUPPORT_STEP)
+    disagreement, pixels = [], []
+    for level in levels:
+        points = np.concatenate([grid, np.full((len(grid), 1), level)], axis=1)
+        colours, seen, level_pixels = [], np.ones(len(grid), bool), []
+        for view in views:
+            uv = np.round(project_points(cameras[view], points)[0]).astype(int)
+            inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (
+                uv[:, 1] < height)
+            uv = np.clip(uv, 0, [width - 1, height - 1])
+            seen &= inside & memory_valid[view][uv[:, 1], uv[:, 0]]
+            colours.append(memory[view][uv[:, 1], uv[:, 0]].astype(np.float32))
+            level_pixels.append(uv)
+        pixels.append(level_pixels)
+        disagreement.append(float(np.linalg.norm(colours[0] - colours[1], axis=-1)[
+            seen].mean()) if seen.sum() >= len(grid) // 2 else np.inf)
+    disagreement = np.asarray(disagreement)
+    below = int(np.searchsorted(levels, reach + 1e-9))  # the levels up to the object
+    if not np.isfinite(disagreement[:below]).any():
+        return 0.0
+    least = disagreement[:below].min()
+    lowest = int(np.argmax(disagreement[:below] <= least + SUPPORT_MARGIN))
+    start = int(np.searchsorted(levels, reach - TOP_WINDOW - 1e-9))
+    window = disagreement[start:]
+    best = int(np.argmin(window))
+    tied = window <= window[best] + TOP_TIE
+    first, last = best, best
+    while first > 0 and tied[first - 1]:
+        first -= 1
+    while last < len(window) - 1 and tied[last + 1]:
+        last += 1
+    top = start + (first + last) // 2  # the middle of the run of heights tied with the best
+    if lowest < top < len(levels) - 1 and disagreement[top] <= least + TOP_MARGIN and \
+            disagreement[lowest:top].max() >= disagreement[top] + TOP_PEAK and all(
+                _seen_on_an_object(memory[view], cameras[view], pixels[top][index],
+                                   np.append(np.asarray(xy, np.float64)[:2], levels[top]), size)
+                for index, view in enumerate(views)):
+        return min(float(levels[top]), reach)  # an object let go does not rise
+    return float(levels[lowest])
+
+
+def _seen_on_an_object(image: np.ndarray, camera: CameraCalibration, uv: np.ndarray,
+                       point: np.ndarray, size: float) -> bool:
+    """Whether the pixels ``uv`` [N, 2] of ``image`` [H, W, 3] show an object, not the table.
+
+    Their median distance from the image inpainted over a disk about ``point``'s
+    projection (radius :data:`EXTENT` times ``size`` m at its depth) exceeds
+    :data:`COLOUR_THRESHOLD`, as an object's pixels do in
+    :func:`~ctrl_world_ros.model.composite.held_object.find_held_object`.
+    """
+    height, width = image.shape[:2]
+    centre, depth = project_points(camera, point)
+    radius = EXTENT * camera.fx * size / max(float(depth), 1e-3)
+    region = disk((height, width), centre, radius)
+    background = cv2.inpaint(image, region.astype(np.uint8), 3, cv2.INPAINT_TELEA)
+    distance = np.linalg.norm(image[uv[:, 1], uv[:, 0]].astype(np.float32)
+                              - background[uv[:, 1], uv[:, 0]].astype(np.float32), axis=-1)
+    return bool(np.median(distance) > COLOUR_THRESHOLD)

@@ -1,0 +1,84 @@
+"""Where a let-go object comes to rest: the surface the two fixed views agree on."""
+
+import numpy as np
+
+from ctrl_world_ros.model.composite.support import support_height, SUPPORT_STEP
+from ctrl_world_ros.robot.camera import project_points
+
+TABLE = (180, 140, 100)
+
+
+def test_a_let_go_object_lands_on_the_surface_both_views_agree_on(scene):
+    rig, point, flange = scene
+    memory = np.empty((3, 96, 160, 3), np.uint8)
+    memory[:] = TABLE  # a plain table: the views agree at its height
+    valid = np.ones(memory.shape[:3], bool)
+    cameras = rig.at(flange)
+    xy = point[:2]
+    size = 0.04
+    assert support_height(memory, valid, cameras, rig.on_flange, xy, 0.1, size) == 0.0
+    # the views see different things everywhere but at a surface 5 cm up
+    memory = np.random.default_rng(0).integers(0, 256, memory.shape, np.uint8)
+    offsets = np.linspace(-size / 4, size / 4, 5)
+    for dx in offsets:
+        for dy in offsets:
+            point = np.array([xy[0] + dx, xy[1] + dy, 0.05])
+            (u0, v0), (u1, v1) = (np.round(project_points(cameras[view], point)[0]).astype(
+                int) for view in (0, 1))
+            memory[1, v1, u1] = memory[0, v0, u0]
+    landed = support_height(memory, valid, cameras, rig.on_flange, xy, 0.1, size)
+    assert abs(landed - 0.05) <= SUPPORT_STEP + 1e-9
+    assert support_height(memory, valid, cameras, rig.on_flange, xy, 0.02, size) <= 0.02
+
+
+def _box_views(rig, cameras, centre, edge, sides, top, views=3, height=96, width=160):
+    """Return a table memory [V, H, W, 3] showing a box on the table (z-buffered).
+
+    The box stands on the table at ``centre`` [2] (m), ``edge`` m on a side; its four sides
+    are painted ``sides``, its top ``top``.
+    """
+    memory = np.empty((views, height, width, 3), np.uint8)
+    memory[:] = TABLE
+    half = edge / 2.0
+    steps = np.linspace(-half, half, 80)
+    a, b = (grid.ravel() for grid in np.meshgrid(steps, steps))
+    lift = (b + half)  # a side's height above the table
+    faces = [(np.stack([a, b, np.full_like(a, edge)], -1), top)]
+    for axis in (0, 1):
+        for sign in (-half, half):
+            points = np.stack([a, a, lift], -1)
+            points[:, axis] = sign
+            faces.append((points, sides))
+    for view, camera in enumerate(cameras):
+        if rig.on_flange[view]:
+            continue
+        depth_buffer = np.full((height, width), np.inf)
+        for points, colour in faces:
+            world = points + np.array([centre[0], centre[1], 0.0])
+            uv, depth = project_points(camera, world)
+            uv = np.round(uv).astype(int)
+            inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (
+                uv[:, 1] < height)
+            for (u, v), d in zip(uv[inside], depth[inside]):
+                if d < depth_buffer[v, u]:
+                    depth_buffer[v, u] = d
+                    memory[view, v, u] = colour
+    return memory
+
+
+def test_a_block_let_go_just_above_another_lands_on_its_top(scene):
+    rig, point, flange = scene
+    cameras = rig.at(flange)
+    xy = point[:2]
+    edge, size = 0.05, 0.04
+    memory = _box_views(rig, cameras, xy, edge, sides=(20, 60, 150), top=(40, 100, 240))
+    valid = np.ones(memory.shape[:3], bool)
+    # let go with its bottom 1.2 cm above the box: it lands on the top, not the table
+    landed = support_height(memory, valid, cameras, rig.on_flange, xy, edge + 0.012, size)
+    assert abs(landed - edge) <= SUPPORT_STEP + 1e-9
+    # its bottom estimated from the grasp a few mm below the top: it still lands there,
+    # no higher than it was let go
+    landed = support_height(memory, valid, cameras, rig.on_flange, xy, edge - 0.004, size)
+    assert edge - 0.004 - SUPPORT_STEP - 1e-9 <= landed <= edge - 0.004
+    # let go high above it, the search keeps to the lowest surface the views agree on
+    assert support_height(memory, valid, cameras, rig.on_flange, xy, 0.15, size) < edge
