@@ -56,14 +56,14 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     object (a block under the hand) the views see its different faces; on its top, on a
     bowl's floor, on the table they see the same points. The surface is the lowest height
     whose disagreement is within :data:`SUPPORT_MARGIN` of the least (the table, a bowl's
-    floor), unless a solid's top lies near the object let go: the best-agreeing height
-    (the middle of the run of heights within :data:`TOP_TIE` of it) from
-    :data:`TOP_WINDOW` below ``highest`` to :data:`TOP_ABOVE` above it (the bottom
-    estimated from the grasp can sit at or just below the top), above the lowest one and
-    below the search's end (a minimum, not a disagreement still falling there), within
-    :data:`TOP_MARGIN` of the least (up to ``highest``), with a disagreement at least
-    :data:`TOP_PEAK` higher somewhere between the two (the solid's inside), and seen in
-    both views on something other than what surrounds the footprint
+    floor), unless a solid's top lies near the object let go: the best-agreeing local
+    minimum of the disagreement (the middle of the run of heights within :data:`TOP_TIE`
+    of it) from :data:`TOP_WINDOW` below ``highest`` to :data:`TOP_ABOVE` above it (the
+    bottom estimated from the grasp can sit at or just below the top; above a block the
+    disagreement can fall again, so an end of the search is no minimum), above the lowest
+    one, within :data:`TOP_MARGIN` of the least (up to ``highest``), with a disagreement
+    at least :data:`TOP_PEAK` higher somewhere between the two (the solid's inside), and
+    seen in both views on something other than what surrounds the footprint
     (:func:`_seen_on_an_object`); never above ``highest`` (a let-go object does not rise).
     The sides of a plain block look alike in both views at table height, so without that
     test a block stacked on it would sink to the table. 0 when fewer than two fixed views
@@ -111,8 +111,14 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     least = disagreement[:below].min()
     lowest = int(np.argmax(disagreement[:below] <= least + SUPPORT_MARGIN))
     start = int(np.searchsorted(levels, reach - TOP_WINDOW - 1e-9))
+    inner = np.full(len(disagreement), np.inf)  # the local minima inside the search
+    inner[1:-1] = np.where((disagreement[1:-1] <= disagreement[:-2])
+                           & (disagreement[1:-1] <= disagreement[2:]), disagreement[1:-1],
+                           np.inf)
+    if not np.isfinite(inner[start:]).any():
+        return float(levels[lowest])
     window = disagreement[start:]
-    best = int(np.argmin(window))
+    best = int(np.argmin(inner[start:]))
     tied = window <= window[best] + TOP_TIE
     first, last = best, best
     while first > 0 and tied[first - 1]:
@@ -120,7 +126,7 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     while last < len(window) - 1 and tied[last + 1]:
         last += 1
     top = start + (first + last) // 2  # the middle of the run of heights tied with the best
-    if lowest < top < len(levels) - 1 and disagreement[top] <= least + TOP_MARGIN and \
+    if lowest < top and disagreement[top] <= least + TOP_MARGIN and \
             disagreement[lowest:top].max() >= disagreement[top] + TOP_PEAK and all(
                 _seen_on_an_object(memory[view], cameras[view], pixels[top][index],
                                    np.append(np.asarray(xy, np.float64)[:2], levels[top]), size)
