@@ -24,9 +24,9 @@ from ctrl_world_ros.robot.adapters.crossval import (blend_fitter, cross_validate
                                                     history_fitter, recipe_fitter,
                                                     refit_fitters, RefitBudget)
 from ctrl_world_ros.robot.adapters.evaluation import evaluate_adapters, evaluate_closed_loop
-from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, HISTORY_STEPS,
-                                                     ImpedanceAdapter, ImpedanceConfig,
-                                                     ImpedanceFitConfig)
+from ctrl_world_ros.robot.adapters.impedance import (HISTORY_STEPS, ImpedanceAdapter,
+                                                     ImpedanceConfig)
+from ctrl_world_ros.robot.adapters.impedance_fit import fit_impedance, ImpedanceFitConfig
 from ctrl_world_ros.robot.adapters.mlp import MLPConfig, MLPTrainConfig, train_mlp
 from ctrl_world_ros.robot.adapters.official import OfficialAdapter
 from ctrl_world_ros.robot.adapters.registry import (load_adapter, parse_spec,

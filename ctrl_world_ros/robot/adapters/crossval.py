@@ -33,10 +33,11 @@ from ctrl_world_ros.robot.adapters.blend import (BlendAdapter, BlendConfig,
 from ctrl_world_ros.robot.adapters.chunks import extract_chunks
 from ctrl_world_ros.robot.adapters.evaluation import (closed_loop_chunks, CLOSED_LOOP_METRICS,
                                                       score_adapter, score_closed_loop)
-from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, gripper_chunks,
-                                                     HISTORY_CANDIDATES, HistoryConfig,
-                                                     ImpedanceAdapter, ImpedanceConfig,
-                                                     ImpedanceFitConfig, select_history)
+from ctrl_world_ros.robot.adapters.impedance import (gripper_chunks, HISTORY_CANDIDATES,
+                                                     HistoryConfig, ImpedanceAdapter,
+                                                     ImpedanceConfig)
+from ctrl_world_ros.robot.adapters.impedance_fit import (fit_impedance, ImpedanceFitConfig,
+                                                         select_history)
 from ctrl_world_ros.robot.adapters.mlp import MLPConfig, MLPTrainConfig, train_mlp
 from ctrl_world_ros.robot.adapters.registry import load_adapter, shipped_adapter_names
 from ctrl_world_ros.robot.adapters.tracking import (fit_tracking_structure, TrackingConfig,
@@ -321,7 +322,7 @@ def history_fitter(fitted: Fitter,
 
     ``fitted`` is typically ``refit_fitters(['impedance'])['impedance']`` (its fold fit
     shared through the fold cache); the settings are chosen by
-    :func:`~ctrl_world_ros.robot.adapters.impedance.select_history` on the fold's
+    :func:`~ctrl_world_ros.robot.adapters.impedance_fit.select_history` on the fold's
     training episodes only.
     """
     def history(train: Sequence[RecordedEpisode], cache: MutableMapping[str, object]):

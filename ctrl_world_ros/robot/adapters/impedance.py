@@ -50,19 +50,13 @@ model's own predictions, the estimate and the observer's corrections are about 0
 The gripper (:class:`GripperModel`) follows its position command after a delay of
 whole steps, closing a fraction of the remaining gap per step at most a rate limit.
 
-The parameters (a few per joint, about 50 in all) are fit by L-BFGS on a smoothed
-absolute error of the chunk positions plus a weak pull toward a shared physical prior
-(and, with ``shrink_weight``, of each per-joint parameter toward its mean over the
-joints: the shipped file's recipe, which generalises best to unseen episodes);
-chunks during which the controller was halted (every joint still to 1e-7 rad while
-commanded) are left out of the fit. The result is readable JSON.
+The parameters (a few per joint, about 50 in all) are fit on DROID episodes by
+:mod:`~ctrl_world_ros.robot.adapters.impedance_fit`; the result is readable JSON.
 """
 
 from dataclasses import asdict, dataclass
-import json
 import math
-from pathlib import Path
-from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -70,7 +64,6 @@ import torch
 from ctrl_world_ros.robot.actions import (ARM_DOF, CONTROL_HZ, MAX_JOINT_DELTA_RAD,
                                           normalize_joint_velocity)
 from ctrl_world_ros.robot.adapters.base import AdapterHistory, CHUNK_STEPS
-from ctrl_world_ros.robot.adapters.chunks import ChunkSet, extract_chunks
 from ctrl_world_ros.robot.adapters.json_file import JsonFileAdapter
 from ctrl_world_ros.robot.adapters.tracking import flange_frame, FlangeFrame
 from ctrl_world_ros.robot.episode import RecordedEpisode
@@ -84,12 +77,6 @@ FORMAT_VERSION = 1
 
 CARTESIAN_DOF = 6
 """Cartesian impedance axes (x, y, z, then rotations about x, y, z)."""
-
-HALT_STILL_RAD = 1e-7
-"""A step in which every joint moves less than this (rad) while commanded is a halt."""
-
-HALT_COMMAND = 0.2
-"""Smallest largest-|command| of a step that counts as commanded for halt detection."""
 
 PRIOR: Dict[str, Tuple[float, int]] = {
     'log_kq': (math.log(150.0), ARM_DOF),
@@ -109,8 +96,8 @@ PRIOR: Dict[str, Tuple[float, int]] = {
 1/s^2, damping in 1/s, friction in rad/s^2 per unit inertia, metres, log values."""
 
 SHRUNK = ('log_kq', 'log_dq', 'log_fc', 'log_amax')
-"""Per-joint log parameters that ``ImpedanceFitConfig.shrink_weight`` pulls toward their
-mean over the joints (stiffness, damping and friction per unit inertia, the
+"""Per-joint log parameters that ``impedance_fit.ImpedanceFitConfig.shrink_weight`` pulls
+toward their mean over the joints (stiffness, damping and friction per unit inertia, the
 acceleration limit)."""
 
 _OPTIONAL = {'payload': ('force', 'payload_offset'), 'torque_bias': ('torque_bias',),
@@ -131,8 +118,6 @@ GRIPPER_RATES = (0.03, 0.05, 0.07, 0.1, 0.15, 1.0)
 
 DISTURBANCE_PROBE = 1e-3
 """Torque step of the finite differences of the disturbance estimate (model units)."""
-
-PathLike = Union[str, Path]
 
 
 @dataclass(frozen=True)
@@ -241,7 +226,7 @@ class ImpedanceConfig:
         acceleration_limit: saturate each joint's acceleration at a fitted limit.
         pose_bias: make the torque offsets affine in the joint positions (a fitted
             7 x 7 gain about :data:`READY_POSE`, ridge-regularised by
-            ``ImpedanceFitConfig.pose_bias_weight``).
+            ``impedance_fit.ImpedanceFitConfig.pose_bias_weight``).
         frame_refresh: recompute the Jacobian and payload torque at the predicted
             position every this many control steps (0: only at the chunk start).
 
@@ -272,53 +257,6 @@ class ImpedanceConfig:
             raise ValueError(f'frame_refresh must be an int >= 0, got {self.frame_refresh!r}')
         if self.payload and not self.hybrid:
             raise ValueError('payload needs hybrid=True (it acts through the Jacobian)')
-
-
-@dataclass(frozen=True)
-class ImpedanceFitConfig:
-    """How :func:`fit_impedance` fits.
-
-    Attributes:
-        max_iterations: L-BFGS iterations.
-        loss_scale: the fit minimises mean sqrt(e^2 + s^2) of the position errors e,
-            rad (about the mean absolute error, smooth below s); 0 gives least squares.
-        prior_weight: weight of the squared distance of the parameters to the shared
-            prior (:data:`PRIOR`) added to the loss; 0 turns it off.
-        shrink_weight: weight of the squared spread of each per-joint log parameter
-            (:data:`SHRUNK`) about its mean over the joints added to the loss: the
-            joints' values are shrunk toward a common one; 0 turns it off.
-        pose_bias_weight: ridge weight of the squared pose-dependent torque gains
-            (``ImpedanceConfig.pose_bias``) added to the loss, on top of the prior.
-        stride: start-step stride of the fit chunks.
-        drop_halted: leave out chunks in which the controller was halted.
-        episode_weights: weigh every episode the same in the loss (else every chunk).
-
-    """
-
-    max_iterations: int = 200
-    loss_scale: float = 0.002
-    prior_weight: float = 1e-5
-    shrink_weight: float = 0.0
-    pose_bias_weight: float = 0.0
-    stride: int = 3
-    drop_halted: bool = True
-    episode_weights: bool = True
-
-    def __post_init__(self) -> None:
-        """Validate the budget and weights."""
-        if not isinstance(self.max_iterations, int) or self.max_iterations < 1:
-            raise ValueError(f'max_iterations must be an int >= 1, got '
-                             f'{self.max_iterations!r}')
-        if not self.loss_scale >= 0:
-            raise ValueError(f'loss_scale must be >= 0, got {self.loss_scale!r}')
-        for name in ('prior_weight', 'shrink_weight', 'pose_bias_weight'):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f'{name} must be >= 0, got {getattr(self, name)!r}')
-        if not isinstance(self.stride, int) or self.stride < 1:
-            raise ValueError(f'stride must be an int >= 1, got {self.stride!r}')
-        for name in ('drop_halted', 'episode_weights'):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f'{name} must be a bool, got {getattr(self, name)!r}')
 
 
 class Segment(NamedTuple):
@@ -571,10 +509,10 @@ HISTORY_CANDIDATES: Tuple[HistoryConfig, ...] = (
     HistoryConfig(steps=10, gain=1.0, disturbance=True, ridge=1e-3),
     HistoryConfig(steps=10, gain=1.0, disturbance=True, ridge=1e-2),
 )
-"""History settings :func:`select_history` chooses among: no history, the observer over
-the last 10 steps, and that with a disturbance estimate at three ridge weights a decade
-apart (the gain, step count and ridge range from a check of the shipped file on its
-own fit episodes)."""
+"""History settings :func:`~ctrl_world_ros.robot.adapters.impedance_fit.select_history`
+chooses among: no history, the observer over the last 10 steps, and that with a
+disturbance estimate at three ridge weights a decade apart (the gain, step count and
+ridge range from a check of the shipped file on its own fit episodes)."""
 
 OBSERVER_HISTORY = HistoryConfig(steps=10, gain=1.0, disturbance=True, ridge=1e-3)
 """The history settings of the ``impedance_history`` adapter spec: the observer over the
@@ -770,179 +708,3 @@ class ImpedanceAdapter(JsonFileAdapter):
         except ValueError as error:
             raise ValueError(f'{source}: {error}') from error
         return cls(model, data.get('metadata'), gripper=gripper, history=history)
-
-    @classmethod
-    def fit(cls, episodes: Sequence[RecordedEpisode], config: ImpedanceConfig = ImpedanceConfig(),
-            fit: ImpedanceFitConfig = ImpedanceFitConfig()) -> 'ImpedanceAdapter':
-        """Fit on DROID episodes; see :func:`fit_impedance`."""
-        return fit_impedance(episodes, config, fit)
-
-
-def measure_command_phase(paths: Sequence[PathLike]) -> float:
-    """Measure when DROID's commands arrive, from annotation files' recorded targets.
-
-    DROID records the target it sent, ``action.joint_position = q_c + 0.2 v`` with
-    q_c the joints when the command arrived. Fitting ``q_c - q[t] = phase (q[t+1] -
-    q[t])`` by least squares over all steps gives the fraction of a step from the
-    observation t to the command's arrival.
-
-    Raises:
-        ValueError: a file without the 15 Hz joint, velocity and target fields, or no
-            motion to fit on.
-
-    """
-    numerator = denominator = 0.0
-    for path in paths:
-        data = json.loads(Path(path).read_text(encoding='utf-8'))
-        try:
-            q = np.asarray(data['observation.state.joint_position'], dtype=np.float64)
-            v = np.asarray(data['action.joint_velocity'], dtype=np.float64)
-            target = np.asarray(data['action.joint_position'], dtype=np.float64)
-        except KeyError as error:
-            raise ValueError(f'{path}: no 15 Hz field {error} (droid_subset layout '
-                             'needed)') from error
-        arrived = target - MAX_JOINT_DELTA_RAD * normalize_joint_velocity(v)
-        step = (q[1:] - q[:-1]).ravel()
-        offset = (arrived[:-1] - q[:-1]).ravel()
-        numerator += float(step @ offset)
-        denominator += float(step @ step)
-    if denominator <= 0.0:
-        raise ValueError('no joint motion to measure the command phase on')
-    return numerator / denominator
-
-
-def halted_chunks(chunks: ChunkSet) -> np.ndarray:
-    """Return a bool [M] mask of the chunks with a halted step (module doc)."""
-    positions = np.concatenate([chunks.q0[:, None], chunks.targets], axis=1)
-    still = np.abs(np.diff(positions, axis=1)).max(axis=2) < HALT_STILL_RAD
-    commanded = np.abs(chunks.velocities).max(axis=2) > HALT_COMMAND
-    return (still & commanded).any(axis=1)
-
-
-def _select(chunks: ChunkSet, keep: np.ndarray) -> ChunkSet:
-    return ChunkSet(chunks.q0[keep], chunks.velocities[keep], chunks.targets[keep],
-                    chunks.episode[keep], chunks.start[keep])
-
-
-def _loss(model: ImpedanceModel, q0: torch.Tensor, commands: torch.Tensor,
-          targets: torch.Tensor, frame: FlangeFrame, weights: torch.Tensor,
-          fit: ImpedanceFitConfig) -> torch.Tensor:
-    positions, _ = model(q0, commands, frame)
-    squared = (positions - targets) ** 2
-    scale = fit.loss_scale
-    per_chunk = torch.mean(torch.sqrt(squared + scale ** 2) if scale > 0 else squared,
-                           dim=(1, 2))
-    loss = torch.mean(per_chunk * weights)
-    if fit.prior_weight > 0:
-        penalty = sum(torch.sum((p - PRIOR[name][0]) ** 2)
-                      for name, p in model.named_parameters() if p.requires_grad)
-        loss = loss + fit.prior_weight * penalty
-    if fit.shrink_weight > 0:
-        spread = sum(torch.sum((p - p.mean()) ** 2) for name, p in model.named_parameters()
-                     if name in SHRUNK and p.requires_grad)
-        loss = loss + fit.shrink_weight * spread
-    if fit.pose_bias_weight > 0 and model.bias_gain.requires_grad:
-        loss = loss + fit.pose_bias_weight * torch.sum(model.bias_gain ** 2)
-    return loss
-
-
-def fit_impedance_chunks(chunks: ChunkSet, config: ImpedanceConfig = ImpedanceConfig(),
-                         fit: ImpedanceFitConfig = ImpedanceFitConfig(),
-                         fk: Optional[ForwardKinematics] = None) -> ImpedanceModel:
-    """Fit an impedance model to chunks (all of them; no halt filtering here).
-
-    Raises:
-        ValueError: no chunk.
-
-    """
-    if len(chunks) == 0:
-        raise ValueError('no 15-step chunk to fit the impedance model on')
-    fk = fk or ForwardKinematics()
-    q0 = torch.from_numpy(chunks.q0)
-    commands = torch.from_numpy(normalize_joint_velocity(chunks.velocities))
-    targets = torch.from_numpy(chunks.targets)
-    with torch.no_grad():
-        frame = flange_frame(fk, q0)
-    model = ImpedanceModel(config, fk)
-    weights = torch.ones(len(chunks), dtype=torch.float64)
-    if fit.episode_weights:  # every episode weighs the same, as in cross-validation
-        counts = np.bincount(chunks.episode)
-        present = np.count_nonzero(counts)
-        weights = torch.from_numpy(len(chunks) / (present * counts[chunks.episode]))
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=fit.max_iterations,
-                                  line_search_fn='strong_wolfe', tolerance_grad=1e-12,
-                                  tolerance_change=1e-14, history_size=20)
-
-    def closure() -> torch.Tensor:
-        optimizer.zero_grad()
-        loss = _loss(model, q0, commands, targets, frame, weights, fit)
-        loss.backward()
-        return loss
-
-    optimizer.step(closure)
-    return model.eval()
-
-
-def fit_impedance(episodes: Sequence[RecordedEpisode], config: ImpedanceConfig = ImpedanceConfig(),
-                  fit: ImpedanceFitConfig = ImpedanceFitConfig()) -> ImpedanceAdapter:
-    """Fit an impedance adapter on DROID episodes (chunks every ``fit.stride`` steps).
-
-    The gripper model is chosen on the same episodes. The adapter's ``metadata``
-    records the fit episodes and settings, the chunks left out as halted, and the
-    training error (joint MAE over 15-step chunks every 5th step, rad).
-
-    Raises:
-        ValueError: no 15-step chunk in the episodes (after leaving out halts).
-
-    """
-    fk = ForwardKinematics()
-    chunks = extract_chunks(episodes, stride=fit.stride)
-    halted = halted_chunks(chunks) if fit.drop_halted else np.zeros(len(chunks), dtype=bool)
-    model = fit_impedance_chunks(_select(chunks, ~halted), config, fit, fk)
-    adapter = ImpedanceAdapter(model, fk=fk, gripper=GripperModel.fit(episodes))
-    evaluation = extract_chunks(episodes)
-    train_mae = float(np.mean(np.abs(adapter.predict(evaluation.q0, evaluation.velocities)
-                                     - evaluation.targets)))
-    adapter.metadata.update({
-        'fit_episodes': [str(e.episode_id) for e in episodes],
-        'fit': asdict(fit),
-        'fit_chunks': int((~halted).sum()),
-        'halted_chunks_left_out': int(halted.sum()),
-        'train_joint_mae_rad': train_mae,
-    })
-    return adapter
-
-
-def select_history(adapter: ImpedanceAdapter, episodes: Sequence[RecordedEpisode],
-                   candidates: Sequence[HistoryConfig] = HISTORY_CANDIDATES
-                   ) -> ImpedanceAdapter:
-    """Choose the history settings with the lowest joint MAE on ``episodes``.
-
-    Scores each candidate on the episodes' 15-step chunks (every 5th start), each
-    chunk given up to the candidates' largest ``steps`` of what came before it
-    (:func:`~ctrl_world_ros.robot.adapters.evaluation.predict_chunks`); the episodes
-    are typically the ones the adapter was fit on (no held-out data is looked at).
-
-    Returns:
-        the adapter with the chosen settings (the model shared); its metadata's
-        ``history_selection`` holds every candidate's error.
-
-    Raises:
-        ValueError: no candidate, or no 15-step chunk in the episodes.
-
-    """
-    from ctrl_world_ros.robot.adapters.evaluation import predict_chunks  # no import cycle
-    if not candidates:
-        raise ValueError('no history candidate to choose from')
-    chunks = extract_chunks(episodes)
-    if len(chunks) == 0:
-        raise ValueError('no 15-step chunk to choose the history settings on')
-    steps = max(c.steps for c in candidates)
-    errors = [float(np.mean(np.abs(predict_chunks(adapter.with_history(c), chunks, episodes,
-                                                  steps) - chunks.targets)))
-              for c in candidates]
-    best = adapter.with_history(candidates[int(np.argmin(errors))])
-    best.metadata = {**best.metadata, 'history_selection': [
-        {**asdict(c), 'joint_mae_rad': e} for c, e in zip(candidates, errors)]}
-    return best

@@ -15,8 +15,8 @@ from ctrl_world_ros.robot.adapters.chunks import extract_chunks
 from ctrl_world_ros.robot.adapters.crossval import (blend_fitter, cross_validate,
                                                     refit_fitters, RefitBudget)
 from ctrl_world_ros.robot.adapters.evaluation import joint_mae
-from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, ImpedanceConfig,
-                                                     ImpedanceFitConfig, ImpedanceModel)
+from ctrl_world_ros.robot.adapters.impedance import ImpedanceConfig, ImpedanceModel
+from ctrl_world_ros.robot.adapters.impedance_fit import fit_impedance, ImpedanceFitConfig
 from ctrl_world_ros.robot.adapters.mlp import JointDeltaMLP
 from ctrl_world_ros.robot.adapters.official import OFFICIAL_CONFIG
 

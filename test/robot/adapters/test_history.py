@@ -16,8 +16,8 @@ from ctrl_world_ros.robot.adapters.evaluation import (closed_loop_chunks, joint_
                                                       predict_chunks, roll_closed_loop,
                                                       score_closed_loop)
 from ctrl_world_ros.robot.adapters.impedance import (HistoryConfig, ImpedanceConfig,
-                                                     ImpedanceModel, OBSERVER_HISTORY,
-                                                     select_history)
+                                                     ImpedanceModel, OBSERVER_HISTORY)
+from ctrl_world_ros.robot.adapters.impedance_fit import select_history
 
 READY = np.array([0.0, -0.6, 0.0, -2.4, 0.0, 1.9, 0.0])
 TORQUE = np.array([0.6, -0.8, 0.5, 0.7, -0.4, 0.6, -0.5])

@@ -13,11 +13,11 @@ from ctrl_world_ros.robot.adapters import (ImpedanceAdapter, load_adapter, Naive
 from ctrl_world_ros.robot.adapters.chunks import ChunkSet, extract_chunks
 from ctrl_world_ros.robot.adapters.crossval import cross_validate, refit_fitters, RefitBudget
 from ctrl_world_ros.robot.adapters.evaluation import joint_mae
-from ctrl_world_ros.robot.adapters.impedance import (fit_impedance, fit_impedance_chunks,
-                                                     GripperModel, halted_chunks,
-                                                     ImpedanceConfig, ImpedanceFitConfig,
-                                                     ImpedanceModel, measure_command_phase,
+from ctrl_world_ros.robot.adapters.impedance import (GripperModel, ImpedanceConfig, ImpedanceModel,
                                                      READY_POSE)
+from ctrl_world_ros.robot.adapters.impedance_fit import (fit_impedance, fit_impedance_chunks,
+                                                         halted_chunks, ImpedanceFitConfig,
+                                                         measure_command_phase)
 
 DECOUPLED = ImpedanceConfig(hybrid=False, payload=False)
 """Independent joints: each joint's stiffness, damping and friction are identifiable."""
