@@ -15,16 +15,19 @@ Examples::
 
     python bench/chunk_latency.py --config default --threads 1
     python bench/chunk_latency.py --config default --threads 1 --glibc-default-allocator
+    python bench/chunk_latency.py --config default --threads 1 --composite-autocast bfloat16
     python bench/chunk_latency.py --config latent_default --preset fast
     python bench/chunk_latency.py --config svd --preset official --device cuda
 """
 
 import argparse
+import contextlib
 import json
 import platform
 import resource
 import statistics
 import time
+from typing import Optional
 
 import numpy as np
 import torch
@@ -60,8 +63,13 @@ def _synchronise(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def composite_chunks(name: str, steps: int, repeats: int, keep_freed_memory: bool) -> dict:
-    """Time whole engine steps of a compositing model; return the summary fields."""
+def composite_chunks(name: str, steps: int, repeats: int, keep_freed_memory: bool,
+                     autocast: Optional[str] = None) -> dict:
+    """Time whole engine steps of a compositing model; return the summary fields.
+
+    ``autocast`` ('bfloat16'): run each step under CPU autocast to that dtype (the
+    network's convolutions in it; not how the engine runs by default).
+    """
     torch.manual_seed(0)
     model = CompositeWorldModel.from_config(name).eval()
     engine = ImaginationEngine(model, load_adapter('tracking'), ForwardKinematics(),
@@ -70,12 +78,16 @@ def composite_chunks(name: str, steps: int, repeats: int, keep_freed_memory: boo
     engine.reset(from_episode_bag(SIM_START))
     velocity = np.tile([0.3, 0.2, 0.0, -0.2, 0.0, 0.3, 0.1], (15, 1))
     closing = np.linspace(0.0, 1.0, 15)
-    engine.step(velocity, closing)  # warm-up
+    precision = (torch.autocast('cpu', dtype=getattr(torch, autocast)) if autocast
+                 else contextlib.nullcontext())
+    with precision:
+        engine.step(velocity, closing)  # warm-up
     times = []
     faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for index in range(repeats):
         start = time.perf_counter()
-        engine.step(velocity * (-1) ** index, closing[::(-1) ** index])
+        with precision:
+            engine.step(velocity * (-1) ** index, closing[::(-1) ** index])
         times.append(time.perf_counter() - start)
     faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / repeats
     seconds = statistics.median(times)
@@ -85,7 +97,8 @@ def composite_chunks(name: str, steps: int, repeats: int, keep_freed_memory: boo
             'network_forwards_per_chunk': steps,
             'imagined_seconds_per_chunk': 1.0, 'seconds_per_chunk': seconds,
             'seconds_per_chunk_min': min(times), 'realtime_factor': 1.0 / seconds,
-            'keep_freed_memory': keep_freed_memory, 'minor_page_faults_per_chunk': faults}
+            'keep_freed_memory': keep_freed_memory, 'minor_page_faults_per_chunk': faults,
+            'autocast': autocast}
 
 
 def main() -> None:
@@ -105,12 +118,16 @@ def main() -> None:
     parser.add_argument('--glibc-default-allocator', action='store_true',
                         help='compositing configs: leave the allocator as glibc sets it (the '
                              'engine keeps freed memory by default; for comparison)')
+    parser.add_argument('--composite-autocast', choices=('bfloat16',), default=None,
+                        help='compositing configs: run each chunk under CPU autocast to this '
+                             'dtype (a CPU with native bfloat16; not the engine default)')
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.config in composite_config_names():
         print(json.dumps(composite_chunks(args.config, args.steps or 1, args.repeats,
-                                          not args.glibc_default_allocator)))
+                                          not args.glibc_default_allocator,
+                                          args.composite_autocast)))
         return
     device = torch.device(args.device)
     config = get_config(args.config)
