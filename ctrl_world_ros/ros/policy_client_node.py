@@ -277,10 +277,10 @@ class PolicyClientNode(Node):
         if self._stop.is_set():
             return
         first_line = text.splitlines()[0] if text else text
+        if self.context.ok():  # logged before the status says so: a stop then loses no line
+            self.get_logger().error(f'{text} (no more actions are sent)')
         self._update_status(state='error', detail='stopped: no more actions are sent',
                             error=first_line)
-        if self.context.ok():
-            self.get_logger().error(f'{text} (no more actions are sent)')
 
     def _begin_episode(self) -> Tuple[SyncedObservation, str]:
         """Wait for the robot, reset it; return its first observation and the instruction."""

@@ -508,11 +508,11 @@ def test_without_a_robot_the_client_reports_the_timeout_and_stays_up(ros_env, tm
         client = _client(ros_env, tmp_path / 'client.log', {'timeout_s': 2.0})
         try:
             status = listener.wait_for_status(mark, 'error')
+            client.wait_for_output('timed out after 2 s waiting for the robot')
         finally:
             _stop(client)
         assert 'timed out after 2 s waiting for the robot' in status['error'], status
         assert (status['steps'], status['inferences']) == (0, 0)
-        assert 'timed out after 2 s waiting for the robot' in client.log()
     finally:
         listener.close()
         rclpy.try_shutdown(context=context)
