@@ -44,6 +44,22 @@ def test_the_object_at_the_grasp_point_is_found_and_cleared_from_the_memory(scen
     assert unseen[0] is None and unseen[1] is memory
 
 
+def test_the_objects_shaded_face_goes_with_it_and_leaves_no_ghost(scene):
+    """A yellow block's face in shade is nearer the table's RGB than the lit top's."""
+    rig, point, flange = scene
+    memory, painted = _table_with_block(rig, point)
+    top = np.array([220, 220, 30])
+    shade = (top * 0.6).astype(np.uint8)  # the same chromaticity, darker
+    assert np.linalg.norm(shade - np.asarray(TABLE)) < np.linalg.norm(shade - top)
+    face = np.roll(painted, 2, axis=1) & ~painted  # two columns beside the top
+    memory[painted] = top
+    memory[face] = shade
+    held, cleared = find_held_object(memory, np.ones(memory.shape[:3], bool),
+                                     rig.at(flange), rig.on_flange, point)
+    assert np.array_equal(held.mask, painted | face)
+    assert np.abs(cleared.astype(int) - TABLE).max() <= 2  # no ghost of the face left
+
+
 def test_a_held_object_moves_with_the_grasp_point_and_comes_to_rest_below_it(scene):
     rig, point, flange = scene
     memory, painted = _table_with_block(rig, point)

@@ -156,6 +156,9 @@ def find_held_object(memory: np.ndarray, memory_valid: np.ndarray,
         pixels = memory[view].astype(np.float32)
         median = np.median(pixels[differs & seeds], axis=0)
         alike = np.linalg.norm(pixels - median, axis=-1) < distance  # nearer it than the table
+        # its shaded faces too: the same chromaticity, darker (left behind, a face's few
+        # pixels would be a ghost of the object where it was)
+        alike |= _of_colour(memory[view], median)
         found = _touching(differs & alike, seeds)
         if found.sum() < MIN_PIXELS:
             continue
