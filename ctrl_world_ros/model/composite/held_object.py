@@ -8,8 +8,9 @@ change gate. Here the robot's own knowledge moves it:
 * at the frame the gripper closes (:func:`find_held_object`): in each fixed view, the
   background memory's pixels that differ from the memory inpainted there from its
   surroundings, connected to such pixels within :data:`SEARCH_RADIUS` of the grasp
-  point's projection and nearer their median colour than the background's, are the
-  object (none: the grasp missed, nothing is held). Given the flange pose (the model
+  point's projection and nearer their median colour than the background's or of its
+  chromaticity (a face in shade), are the object (none: the grasp missed, nothing is
+  held). Given the flange pose (the model
   config's ``grasp_fit``), it is held only if it fits between the open fingers
   (:mod:`~ctrl_world_ros.model.composite.grasp_fit`: its centre triangulated from the two
   fixed views, where they place it to :data:`FIT_PRECISION`): where a finger comes down
