@@ -82,3 +82,38 @@ def test_a_block_let_go_just_above_another_lands_on_its_top(scene):
     assert edge - 0.004 - SUPPORT_STEP - 1e-9 <= landed <= edge - 0.004
     # let go high above it, the search keeps to the lowest surface the views agree on
     assert support_height(memory, valid, cameras, rig.on_flange, xy, 0.15, size) < edge
+
+
+def _grid_pixels(camera, xy, size, level):
+    """Return [25, 2] int the pixels (u, v) of the search's grid at ``level`` m."""
+    offsets = np.linspace(-size / 4, size / 4, 5)
+    grid = np.stack(np.meshgrid(offsets, offsets), axis=-1).reshape(-1, 2) + xy
+    points = np.concatenate([grid, np.full((len(grid), 1), level)], axis=1)
+    return np.round(project_points(camera, points)[0]).astype(int)
+
+
+def test_a_view_that_cannot_tell_the_heights_apart_drops_the_object_to_the_table(scene):
+    """A white bowl's inside: one view clipped to white, the other shaded, a bright band."""
+    rig, point, flange = scene
+    cameras = rig.at(flange)
+    xy, size = point[:2], 0.04
+    memory = np.empty((3, 96, 160, 3), np.uint8)
+    memory[0] = 255  # clipped: alike at every height
+    memory[1] = 180  # the far view's shaded inside ...
+    for u, v in _grid_pixels(cameras[1], xy, size, 0.03):
+        memory[1, v, u] = 250  # ... and a lit band it sees at 3 cm
+    valid = np.ones(memory.shape[:3], bool)
+    assert support_height(memory, valid, cameras, rig.on_flange, xy, 0.06, size) == 0.0
+    # the first view seeing a top at 3 cm unlike the heights below it: a surface there
+    for u, v in _grid_pixels(cameras[0], xy, size, 0.03):
+        memory[0, v, u] = 250
+    landed = support_height(memory, valid, cameras, rig.on_flange, xy, 0.06, size)
+    assert abs(landed - 0.03) <= SUPPORT_STEP + 1e-9
+
+
+def test_views_that_agree_at_no_height_drop_the_object_to_the_table(scene):
+    rig, point, flange = scene
+    memory = np.random.default_rng(1).integers(0, 256, (3, 96, 160, 3), np.uint8)
+    valid = np.ones(memory.shape[:3], bool)
+    assert support_height(memory, valid, rig.at(flange), rig.on_flange, point[:2], 0.08,
+                          0.04) == 0.0

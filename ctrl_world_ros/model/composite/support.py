@@ -39,6 +39,19 @@ TOP_MARGIN = 20.0
 """How much more (mean RGB distance) the views may disagree on a solid's top than at the
 height they agree on best."""
 
+FLAT_VIEW = 8.0
+"""Mean RGB distance (0-255 scale) within which a fixed view sees the footprint's points
+alike from the table up to a surface found: a textureless one (a white bowl's lit inside,
+clipped to white), where that view cannot tell the heights apart."""
+
+FLAT_ABOVE = 0.02
+"""Height (m) from which a surface found must look different in each view from the
+heights below it (a bowl's floor at 1 cm and the table's texture may not)."""
+
+NO_SURFACE = 70.0
+"""Mean RGB distance above which the two views agree at no height: neither sees a surface
+the other does (a far view sees a bowl's inner wall only)."""
+
 TOP_PEAK = 10.0
 """How much more (mean RGB distance) the views must disagree somewhere between the lowest
 surface and a solid's top (inside the solid they see different faces) than on the top."""
@@ -67,7 +80,11 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     (:func:`_seen_on_an_object`); never above ``highest`` (a let-go object does not rise).
     The sides of a plain block look alike in both views at table height, so without that
     test a block stacked on it would sink to the table. 0 when fewer than two fixed views
-    see the footprint.
+    see the footprint, when the views agree at no height (by more than
+    :data:`NO_SURFACE`), or when one of them sees the surface's points alike with the
+    points below it down to the table (within :data:`FLAT_VIEW`; a surface from
+    :data:`FLAT_ABOVE` up: a textureless one, such as a white bowl's inside clipped to
+    white, where that view cannot tell the heights apart).
 
     Args:
         memory: [V, H, W, 3] uint8 the background memory.
@@ -89,7 +106,7 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
         xy, np.float64)[:2]
     reach = max(float(highest), 0.0)
     levels = np.arange(0.0, reach + TOP_ABOVE + 1e-9, SUPPORT_STEP)
-    disagreement, pixels = [], []
+    disagreement, pixels, seen_colours = [], [], []
     for level in levels:
         points = np.concatenate([grid, np.full((len(grid), 1), level)], axis=1)
         colours, seen, level_pixels = [], np.ones(len(grid), bool), []
@@ -102,6 +119,7 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
             colours.append(memory[view][uv[:, 1], uv[:, 0]].astype(np.float32))
             level_pixels.append(uv)
         pixels.append(level_pixels)
+        seen_colours.append(np.where(seen[:, None], np.stack(colours), np.nan))
         disagreement.append(float(np.linalg.norm(colours[0] - colours[1], axis=-1)[
             seen].mean()) if seen.sum() >= len(grid) // 2 else np.inf)
     disagreement = np.asarray(disagreement)
@@ -109,6 +127,8 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     if not np.isfinite(disagreement[:below]).any():
         return 0.0
     least = disagreement[:below].min()
+    if least > NO_SURFACE:
+        return 0.0
     lowest = int(np.argmax(disagreement[:below] <= least + SUPPORT_MARGIN))
     start = int(np.searchsorted(levels, reach - TOP_WINDOW - 1e-9))
     inner = np.full(len(disagreement), np.inf)  # the local minima inside the search
@@ -116,7 +136,7 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
                            & (disagreement[1:-1] <= disagreement[2:]), disagreement[1:-1],
                            np.inf)
     if not np.isfinite(inner[start:]).any():
-        return float(levels[lowest])
+        return _evidenced(lowest, levels, seen_colours)
     window = disagreement[start:]
     best = int(np.argmin(inner[start:]))
     tied = window <= window[best] + TOP_TIE
@@ -131,8 +151,36 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
                 _seen_on_an_object(memory[view], cameras[view], pixels[top][index],
                                    np.append(np.asarray(xy, np.float64)[:2], levels[top]), size)
                 for index, view in enumerate(views)):
-        return min(float(levels[top]), reach)  # an object let go does not rise
-    return float(levels[lowest])
+        return min(_evidenced(top, levels, seen_colours), reach)  # it does not rise
+    return _evidenced(lowest, levels, seen_colours)
+
+
+def _evidenced(index: int, levels: np.ndarray, colours: Sequence[np.ndarray]) -> float:
+    """Return ``levels[index]``, or 0 where a view sees it as the heights below it.
+
+    From :data:`FLAT_ABOVE` up, each view must see the surface's points differently from
+    the points below it (:func:`_a_view_is_flat` of ``colours`` [L] of [2, N, 3] up to it).
+    """
+    if levels[index] >= FLAT_ABOVE - 1e-9 and _a_view_is_flat(np.stack(colours[:index + 1])):
+        return 0.0
+    return float(levels[index])
+
+
+def _a_view_is_flat(colours: np.ndarray) -> bool:
+    """Whether a view sees the grid alike at each level: ``colours`` [L, 2, N, 3] (NaN unseen).
+
+    Each view's colours at a level are compared with its colours at the lowest level
+    (mean RGB distance over the points seen at both); flat: within :data:`FLAT_VIEW` at
+    every level.
+    """
+    if len(colours) < 2:
+        return False
+    distance = np.linalg.norm(colours - colours[:1], axis=-1)  # [L, 2, N]
+    seen = ~np.isnan(distance)
+    count = seen.sum(axis=-1)
+    mean = np.where(seen, distance, 0.0).sum(axis=-1) / np.maximum(count, 1)
+    mean[count == 0] = np.inf
+    return bool(np.any(np.all(mean <= FLAT_VIEW, axis=0)))
 
 
 def _seen_on_an_object(image: np.ndarray, camera: CameraCalibration, uv: np.ndarray,
