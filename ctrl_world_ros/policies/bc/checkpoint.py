@@ -8,13 +8,13 @@ import json
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
-from safetensors import safe_open, SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 import torch
 
 from ctrl_world_ros.policies.bc.config import BCConfig
 from ctrl_world_ros.policies.bc.network import BCNetwork
 from ctrl_world_ros.policies.bc.policy import BCPolicy
+from ctrl_world_ros.robot.tensor_file import read_tensor_file
 
 FORMAT_NAME = 'ctrl_world_ros.bc_policy'
 FORMAT_VERSION = 1
@@ -100,15 +100,7 @@ def load_bc(folder: PathLike) -> BCPolicy:
         config = BCConfig.from_dict(json.loads(config_path.read_text()))
     except (json.JSONDecodeError, TypeError, ValueError) as error:
         raise BCCheckpointError(f'{config_path}: not a valid BCConfig ({error})') from error
-    try:
-        with safe_open(str(weights_path), framework='pt') as handle:
-            header = handle.metadata() or {}
-        tensors = load_file(str(weights_path))
-    except (SafetensorError, OSError) as error:
-        raise BCCheckpointError(f'{weights_path}: not a safetensors file ({error})') from error
-    if header.get('format') != FORMAT_NAME:
-        raise BCCheckpointError(f'{weights_path}: not a bc policy (format '
-                                f'{header.get("format")!r}, expected {FORMAT_NAME!r})')
+    tensors, _ = read_tensor_file(weights_path, FORMAT_NAME, 'a bc policy', BCCheckpointError)
     network = BCNetwork(config)
     _check_state(folder, network, tensors)
     network.load_state_dict(tensors)

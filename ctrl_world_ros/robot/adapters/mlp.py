@@ -23,8 +23,7 @@ import sys
 from typing import Optional, Sequence, Tuple, Union
 
 import numpy as np
-from safetensors import safe_open, SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 import torch
 import tqdm
 
@@ -35,6 +34,7 @@ from ctrl_world_ros.robot.adapters.chunks import (ChunkSet, concatenate_chunks,
 from ctrl_world_ros.robot.adapters.evaluation import joint_mae
 from ctrl_world_ros.robot.adapters.tracking import TrackingAdapter
 from ctrl_world_ros.robot.episode import RecordedEpisode
+from ctrl_world_ros.robot.tensor_file import read_tensor_file
 
 FORMAT = 'ctrl_world_ros.mlp_adapter'
 """Value of the ``format`` metadata field of an MLP-adapter safetensors file."""
@@ -253,15 +253,7 @@ class MLPAdapter(ChunkedAdapter):
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f'no MLP adapter file at {path}')
-        try:
-            with safe_open(str(path), framework='pt') as handle:
-                metadata = handle.metadata() or {}
-            tensors = load_file(str(path))
-        except (SafetensorError, OSError) as error:
-            raise ValueError(f'{path}: not a safetensors file ({error})') from error
-        if metadata.get('format') != FORMAT:
-            raise ValueError(f'{path}: not an MLP-adapter file (format '
-                             f'{metadata.get("format")!r}, expected {FORMAT!r})')
+        tensors, metadata = read_tensor_file(path, FORMAT, 'an MLP-adapter file')
         if metadata.get('version') != FORMAT_VERSION:
             raise ValueError(f'{path}: unsupported version {metadata.get("version")!r}')
         try:
