@@ -101,7 +101,7 @@ class ParameterTable:
         for name, value in cls.parameter_defaults().items():
             for line in textwrap.wrap(descriptions[name], width=84):
                 lines.append(f'    # {line}')
-            lines.append(f'    {name}: {_yaml_value(value)}')
+            lines.append(f'    {name}: {yaml_value(value)}')
         return '\n'.join(lines) + '\n'
 
     @classmethod
@@ -115,7 +115,7 @@ class ParameterTable:
         for item in fields(cls):
             kind = _TYPE_NAMES.get(item.type) or (
                 'string[]' if typing.get_args(item.type)[0] is str else 'double[]')
-            default = _yaml_value(defaults[item.name]).replace('|', '\\|')
+            default = yaml_value(defaults[item.name]).replace('|', '\\|')
             description = item.metadata['description'].replace('|', '\\|')
             rows.append(f'| `{item.name}` | {kind} | `{default}` | {description} |')
         return '\n'.join(rows) + '\n'
@@ -178,6 +178,7 @@ def _coerce(name: str, kind: Any, value: Any) -> Any:
 _TYPE_NAMES = MappingProxyType({str: 'string', int: 'integer', float: 'double', bool: 'bool'})
 
 
-def _yaml_value(value: Any) -> str:
-    text = yaml.safe_dump(value, default_flow_style=True, width=1000).strip()
+def yaml_value(value: Any, width: int = 1000) -> str:
+    """Return ``value`` as one YAML flow value (lines wrapped at ``width`` characters)."""
+    text = yaml.safe_dump(value, default_flow_style=True, width=width).strip()
     return text[:-len('...')].strip() if text.endswith('...') else text

@@ -25,10 +25,9 @@ import sys
 from types import MappingProxyType
 from typing import Any, Dict, List, Mapping, Optional, Tuple
 
-import yaml
-
 from ctrl_world_ros.launching.supervisor import ProcessSpec
 from ctrl_world_ros.ros.node_config import DEFAULT_RECORD_FOLDER
+from ctrl_world_ros.ros.parameter_table import param, yaml_value
 
 PACKAGE = 'ctrl_world_ros'
 ROBOTS = ('imagined', 'sim')
@@ -74,11 +73,8 @@ def default_params_file(node: str) -> str:
 
 
 def parameter_value(value: Any) -> str:
-    """Return ``value`` as the YAML text of a ``-p name:=value`` argument."""
-    if isinstance(value, str) and not value:
-        return "''"
-    text = yaml.safe_dump(value, default_flow_style=True, width=10_000).strip()
-    return text[:-len('...')].strip() if text.endswith('...') else text
+    """Return ``value`` as the YAML text of a ``-p name:=value`` argument (one line)."""
+    return yaml_value(value, width=10_000)
 
 
 def _node_parameter_names(node: str) -> Tuple[str, ...]:
@@ -91,9 +87,8 @@ def _node_parameter_names(node: str) -> Tuple[str, ...]:
     return config.parameter_names() + EXTRA_CLIENT_PARAMETERS
 
 
-def argument(default: Any, description: str) -> Any:
-    """Return a dataclass field that is one launch argument: its default and description."""
-    return field(default=default, metadata={'description': description})
+argument = param
+"""Return a dataclass field that is one launch argument: its default and description."""
 
 
 @dataclass(frozen=True)
