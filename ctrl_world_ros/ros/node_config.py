@@ -85,6 +85,19 @@ def resolve_record_folder(value: str,
     return Path(value).expanduser()
 
 
+def check_ros_name(name: str, value: str, kind: str = 'a ROS topic name',
+                   preset: bool = True) -> None:
+    """Refuse a malformed ROS name (white space, a trailing '/', '//') in parameter ``name``.
+
+    With ``preset`` an empty name is allowed (the topic preset's name is taken), else
+    refused. The message reads '<kind> such as '/joint_states'[, or '' for the preset]'.
+    """
+    if (not value and not preset) or (value and (
+            any(c.isspace() for c in value) or value.endswith('/') or '//' in value)):
+        _fail(name, value, f"{kind} such as '/joint_states'"
+              + (", or '' for the preset" if preset else ''))
+
+
 @dataclass(frozen=True)
 class RobotNodeConfig(ParameterTable):
     """Base of the robot nodes' settings; each field of it and of a subclass is one ROS parameter.
@@ -176,11 +189,7 @@ class RobotNodeConfig(ParameterTable):
             _fail('idle_clock_period_s', self.idle_clock_period_s, 'a period >= 0 s')
         self._check()
         for name in TOPIC_FIELDS + self._extra_topic_fields():
-            value = getattr(self, name)
-            if value and (value != value.strip() or any(c.isspace() for c in value)
-                          or value.endswith('/') or '//' in value):
-                _fail(name, value, "a ROS topic name such as '/joint_states', or '' for the "
-                      'preset')
+            check_ros_name(name, getattr(self, name))
         check_joint_prefix(self.joint_prefix)
 
     def _check(self) -> None:

@@ -22,8 +22,8 @@ from typing import ClassVar, Dict, Mapping, Tuple, Union
 
 from ctrl_world_ros.policies.base import CameraCalibration
 from ctrl_world_ros.ros.node_config import (
-    check_joint_prefix, fail, resolve_joint_prefix, shared, SHARED_CHOICES, TOPIC_PRESETS,
-    VIEWS)
+    check_joint_prefix, check_ros_name, fail, resolve_joint_prefix, shared, SHARED_CHOICES,
+    TOPIC_PRESETS, VIEWS)
 from ctrl_world_ros.ros.parameter_table import coerce_parameters, param, ParameterTable
 
 MODES = ('chunk', 'stream')
@@ -172,11 +172,7 @@ class PolicyClientConfig(ParameterTable):
         names = _CLIENT_TOPICS + ('status_topic',) + (
             ('reset_service',) if self.reset_robot else ())
         for name in names:
-            value = getattr(self, name)
-            if (value and (any(c.isspace() for c in value) or value.endswith('/')
-                           or '//' in value)) or (not value and name not in _CLIENT_TOPICS):
-                fail(name, value, "a ROS name such as '/joint_states'" + (
-                    ", or '' for the preset" if name in _CLIENT_TOPICS else ''))
+            check_ros_name(name, getattr(self, name), 'a ROS name', name in _CLIENT_TOPICS)
         check_joint_prefix(self.joint_prefix)
 
     @property
