@@ -18,6 +18,7 @@ import json
 from pathlib import Path
 from typing import Dict, Tuple
 
+from ctrl_world_ros.cli.arguments import add_command_group, add_quiet
 from ctrl_world_ros.data.droid_annotation import load_droid_episodes
 from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
 from ctrl_world_ros.robot.adapters.crossval import (blend_fitter, cross_validate,
@@ -38,10 +39,9 @@ from ctrl_world_ros.robot.adapters.tracking import (fit_tracking_heads,
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``adapter`` command group to the ``ctrl-world`` subparsers."""
-    parser = subparsers.add_parser(
-        'adapter', help='evaluate or fit joint-velocity -> joint-position adapters',
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    commands = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
+    parser, commands = add_command_group(
+        subparsers, 'adapter', 'evaluate or fit joint-velocity -> joint-position adapters',
+        __doc__)
 
     evaluate = commands.add_parser(
         'eval', help='score adapters on DROID episodes (prints one JSON object)',
@@ -146,7 +146,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     fit.add_argument('--holdout-fraction', type=float,
                      default=TrackingFitConfig.holdout_fraction,
                      help='tail of each episode held out to select and score')
-    fit.add_argument('--quiet', action='store_true', help='no progress bar')
+    add_quiet(fit)
     fit.set_defaults(handler=run_fit)
     return parser
 

@@ -1,12 +1,13 @@
 """Command-line options that several ``ctrl-world`` commands share, with one help text.
 
-A command group (``improve``, ``evaluate``, ``sim``, ``bag``), the progress switch
-(``--quiet``), the human labels switch (``--no-human-labels``), the simulator's image size
-(``--height`` / ``--width``) and the world model of the imagined episodes (``--model``,
-``--sampler``, ``--device``, ``--adapter``; both parsed back by :func:`scene_settings`),
-and the imagined rollouts' options of ``improve run`` and ``improve experiment``
-(:func:`add_rollout_arguments`: perturbations, step budget, image size, world model;
-parsed back by :func:`rollout_settings`).
+A command (:func:`add_command`: ``train``) or a command group (``adapter``, ``improve``,
+``evaluate``, ``sim``, ``bag``), the progress switch (``--quiet``), the human labels switch
+(``--no-human-labels``), the simulator's image size (``--height`` / ``--width``) and the
+world model of the imagined episodes (``--model``, ``--sampler``, ``--device``,
+``--adapter``; both parsed back by :func:`scene_settings`), and the imagined rollouts'
+options of ``improve run`` and ``improve experiment`` (:func:`add_rollout_arguments`:
+perturbations, step budget, image size, world model; parsed back by
+:func:`rollout_settings`).
 """
 
 import argparse
@@ -18,12 +19,18 @@ from ctrl_world_ros.model.sampler import SAMPLER_PRESETS
 from ctrl_world_ros.rollout.settings import SIMULATOR_ADAPTER
 
 
+def add_command(subparsers: argparse._SubParsersAction, name: str, summary: str,
+                description: str) -> argparse.ArgumentParser:
+    """Add a ``ctrl-world`` command whose description (its module docstring) keeps its lines."""
+    return subparsers.add_parser(name, help=summary, description=description,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
 def add_command_group(subparsers: argparse._SubParsersAction, name: str, summary: str,
                       description: str
                       ) -> Tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     """Add a command group (its module docstring as description); return it and its commands."""
-    parser = subparsers.add_parser(name, help=summary, description=description,
-                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = add_command(subparsers, name, summary, description)
     return parser, parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
 
 

@@ -14,7 +14,7 @@ from dataclasses import replace
 import json
 from pathlib import Path
 
-from ctrl_world_ros.cli.arguments import add_quiet
+from ctrl_world_ros.cli.arguments import add_command, add_quiet
 from ctrl_world_ros.training.composite_pipeline import run_composite
 from ctrl_world_ros.training.pipeline import run_recipe
 from ctrl_world_ros.training.recipes import CompositeRecipe, get_recipe, RECIPES
@@ -22,9 +22,8 @@ from ctrl_world_ros.training.recipes import CompositeRecipe, get_recipe, RECIPES
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``train`` command to the ``ctrl-world`` subparsers."""
-    parser = subparsers.add_parser(
-        'train', help='train or fine-tune a world model (resumable)',
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = add_command(subparsers, 'train', 'train or fine-tune a world model (resumable)',
+                         __doc__)
     parser.add_argument('--recipe', default='default', choices=sorted(RECIPES),
                         help='training recipe (default: default, the shipped model)')
     parser.add_argument('--data', nargs='+', required=True, metavar='PATH',
