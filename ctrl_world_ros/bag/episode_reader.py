@@ -25,6 +25,7 @@ from ctrl_world_ros.bag.rewrite import MCAP_MAGIC
 from ctrl_world_ros.bag.rosbag2_metadata import (
     parse_bag_metadata, ROSBAG2_METADATA_NAME, SERIALIZED_METADATA_KEY)
 from ctrl_world_ros.bag.topics import JOINT_STATES
+from ctrl_world_ros.robot.actions import NS_PER_S
 
 IMAGE_ENCODINGS = {'rgb8': (3, (0, 1, 2)), 'bgr8': (3, (2, 1, 0)),
                    'rgba8': (4, (0, 1, 2)), 'bgra8': (4, (2, 1, 0))}
@@ -109,7 +110,7 @@ class JointStateSeries:
 
 def stamp_ns(header: Any) -> int:
     """Return a std_msgs/Header's stamp in ns."""
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+    return int(header.stamp.sec) * NS_PER_S + int(header.stamp.nanosec)
 
 
 def image_to_rgb(message: Any) -> np.ndarray:

@@ -16,6 +16,8 @@ from typing import Any, Dict, Mapping, Sequence, Tuple, Union
 
 import yaml
 
+from ctrl_world_ros.robot.actions import NS_PER_S
+
 HISTORY_POLICIES = ('system_default', 'keep_last', 'keep_all', 'unknown')
 RELIABILITY_POLICIES = ('system_default', 'reliable', 'best_effort', 'unknown', 'best_available')
 DURABILITY_POLICIES = ('system_default', 'transient_local', 'volatile', 'unknown',
@@ -116,12 +118,12 @@ def output_queue_depth(chunk_steps: int) -> int:
 
 
 def _duration(nanoseconds: int) -> Dict[str, int]:
-    sec, nsec = divmod(nanoseconds, 1_000_000_000)
+    sec, nsec = divmod(nanoseconds, NS_PER_S)
     return {'sec': sec, 'nsec': nsec}
 
 
 def _nanoseconds(node: Mapping[str, Any]) -> int:
-    return min(int(node['sec']) * 1_000_000_000 + int(node['nsec']), INFINITE_NS)
+    return min(int(node['sec']) * NS_PER_S + int(node['nsec']), INFINITE_NS)
 
 
 def qos_preset(name: str) -> QosProfile:

@@ -30,6 +30,7 @@ from ctrl_world_ros.bag import topics as T
 from ctrl_world_ros.bag.episode_reader import EpisodeReader
 from ctrl_world_ros.data.droid_annotation import load_droid_episode
 from ctrl_world_ros.data.rig_from_episode import read_rig_calibration
+from ctrl_world_ros.robot.actions import CONTROL_HZ, NS_PER_S
 from ctrl_world_ros.robot.camera import RigCalibration
 from ctrl_world_ros.robot.description import finger_to_gripper
 
@@ -143,7 +144,7 @@ def read_mcap_episode(path: PathLike, height: int, width: int,
     gripper = np.clip(finger_to_gripper(joints.positions[joint_index, 7]), 0.0, 1.0)
     frame_poses = np.concatenate([xyz[pose_index], euler[pose_index], gripper[:, None]], 1)
     images = np.stack([s.frames[chosen] for s in series], axis=1)
-    step_ns = 1e9 / 15.0
+    step_ns = NS_PER_S / CONTROL_HZ
     steps = np.round((times - image_times[0]) / step_ns).astype(np.int64)
     extra = metadata.extra if metadata is not None else {}
     return EpisodeFrames(images=resize_views(images, height, width), poses=frame_poses,
