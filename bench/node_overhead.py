@@ -115,7 +115,16 @@ def measure_node(args, env, folder: Path) -> dict:
         raise RuntimeError(f'the node exited with {code}; see {folder / "node.log"}')
     published_at = {int(k): v for k, v in json.loads(out.strip().splitlines()[-1]).items()}
     rows = []
+    missed = [item for item in chunks if item['last_stamp'] not in published_at]
+    if missed:  # the marker's subscription can drop a message on a loaded machine
+        print(f'the publish-time marker missed the last message of {len(missed)} of '
+              f'{len(chunks)} chunks; they are left out', file=sys.stderr)
+    if len(missed) == len(chunks):
+        raise RuntimeError('the publish-time marker received the last message of no chunk; '
+                           f'see {folder / "node.log"}')
     for item in chunks:
+        if item in missed:
+            continue
         published = published_at[item['last_stamp']]
         engine, sent, logged = item['engine_s'], item['sent'], item['logged']
         rows.append({
