@@ -96,8 +96,9 @@ class CompositeConfig:
             sees it stay, the policy's check sees the miss), and what is held is carried
             centred between them (:func:`~ctrl_world_ros.model.composite.held_object.
             find_held_object` with the flange pose; sampling only). Off in the shipped
-            model: on 20 fresh ranking seeds it agreed with the simulator in 209 / 240
-            trials against 211 without (``docs/results.md``).
+            model: on 40 fresh ranking seeds it agreed with the simulator in 416 / 480
+            trials against 412 without, worse (208 against 213) on the 20 not used to
+            choose it (``docs/results.md``, session 17).
         pose_low: lower bound of the pose normalisation (xyz m, euler rad, gripper).
         pose_high: upper bound of the pose normalisation.
 
