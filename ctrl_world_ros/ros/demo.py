@@ -35,7 +35,8 @@ from std_srvs.srv import Trigger
 from ctrl_world_ros.bag.export import export_contact_sheet, export_episode_video
 from ctrl_world_ros.model.config import config_names
 from ctrl_world_ros.model.shipped import shipped_checkpoint
-from ctrl_world_ros.robot.actions import CONTROL_HZ
+from ctrl_world_ros.robot.actions import CONTROL_HZ, NS_PER_S
+from ctrl_world_ros.ros.conversions import stamp_to_ns
 from ctrl_world_ros.ros.world_model_setup import RANDOM_PREFIX
 
 NODE_MODULE = 'ctrl_world_ros.ros.world_model_node'
@@ -126,11 +127,11 @@ class DemoClient:
         self.executor.add_node(self.node)
 
     def _on_state(self, message: JointState) -> None:
-        stamp = _nanoseconds(message.header.stamp)
+        stamp = stamp_to_ns(message.header.stamp)
         self.state_ns = stamp if self.state_ns is None else max(self.state_ns, stamp)
 
     def _on_clock(self, message: Clock) -> None:
-        stamp = _nanoseconds(message.clock)
+        stamp = stamp_to_ns(message.clock)
         self.clock_ns = stamp if self.clock_ns is None else max(self.clock_ns, stamp)
 
     def spin_until(self, done, timeout: float, what: str, node: subprocess.Popen) -> None:
@@ -150,11 +151,6 @@ class DemoClient:
         self.node.destroy_node()
 
 
-def _nanoseconds(stamp) -> int:
-    """Return a builtin_interfaces Time as integer nanoseconds."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 def _drive(client: DemoClient, node: subprocess.Popen, args: argparse.Namespace) -> None:
     client.spin_until(lambda: client.reset_client.service_is_ready(), args.timeout,
                       'world-model node (its ~/reset service)', node)
@@ -163,7 +159,7 @@ def _drive(client: DemoClient, node: subprocess.Popen, args: argparse.Namespace)
     client.spin_until(lambda: client.clock_ns is not None, args.timeout,
                       "the node's /clock", node)
     start_ns = client.clock_ns
-    step_ns = 1e9 / CONTROL_HZ
+    step_ns = NS_PER_S / CONTROL_HZ
     actions = scripted_actions(args.chunks)
     for index in range(args.chunks):
         # The chunk's last step, less half a step for the stamps' rounding to whole ns.

@@ -11,6 +11,9 @@ waits until everything recorded before it is in the file.
 While an episode is open its file is locked (:class:`ctrl_world_ros.bag.recovery.EpisodeFileLock`,
 taken before the first byte is written), so the start-up recovery of another node recording
 into the same folder leaves it alone; the kernel drops the lock when the process ends.
+
+:func:`open_node_recorder` is a robot node's recording set-up: the start-up recovery of
+the files a killed node left (:func:`recover_unclosed`), then the recorder.
 """
 
 from dataclasses import dataclass
@@ -21,11 +24,13 @@ import threading
 from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
 from rclpy.serialization import serialize_message
+import yaml
 
 from ctrl_world_ros.bag.episode_metadata import EpisodeMetadata
 from ctrl_world_ros.bag.episode_writer import EpisodeSummary, EpisodeWriter
 from ctrl_world_ros.bag.qos import QosLike
-from ctrl_world_ros.bag.recovery import EpisodeFileLock
+from ctrl_world_ros.bag.recovery import EpisodeFileLock, recover_folder
+from ctrl_world_ros.ros.node_config import resolve_record_folder, RobotNodeConfig, SetupError
 
 PathLike = Union[str, Path]
 
@@ -193,3 +198,50 @@ class EpisodeRecorder:
                         done.set()
             except Exception as error:  # noqa: B902 - re-raised by close_episode
                 self._errors.setdefault(id(writer), error)
+
+
+def recover_unclosed(folder: Path, logger: Any) -> None:
+    """Recover the unclosed episode files in ``folder`` and log what happened to each."""
+    results = recover_folder(folder)
+    for result in results:
+        if result.report is not None:
+            logger.warning(result.describe())
+        elif result.skipped:
+            logger.info(result.describe())
+        else:
+            logger.error(result.describe() + ' (left as it is)')
+    if results:
+        recovered = sum(result.report is not None for result in results)
+        logger.info(f'start-up recovery in {folder}: {recovered} of {len(results)} unclosed '
+                    'episode files recovered')
+
+
+def open_node_recorder(config: RobotNodeConfig, topics: Sequence[RecordedTopic],
+                       labeller: str, logger: Any) -> Optional[EpisodeRecorder]:
+    """Return the recorder of a robot node's episodes (None: ``record_folder`` is '').
+
+    The unclosed files of a killed node are recovered first (``recover_episodes``); every
+    file carries the node's parameters as ``<NODE_NAME>.yaml``. ``logger`` is the node's.
+
+    Raises:
+        SetupError: the record folder cannot be written.
+
+    """
+    folder = resolve_record_folder(config.record_folder)
+    if folder is None:
+        logger.info("record_folder is '': episodes are not recorded")
+        return None
+    if config.recover_episodes:
+        recover_unclosed(folder, logger)
+    parameters = {config.NODE_NAME: {'ros__parameters': config.to_parameters()}}
+    try:
+        recorder = EpisodeRecorder(
+            folder, topics, labeller=labeller,
+            attachments={f'{config.NODE_NAME}.yaml': yaml.safe_dump(
+                parameters, sort_keys=False).encode()})
+    except OSError as error:
+        raise SetupError(f'cannot record into record_folder {config.record_folder!r} '
+                         f'({folder}): {error}') from None
+    logger.info(f'recording every episode to {folder} (record_folder '
+                f"{config.record_folder!r}; '' turns recording off)")
+    return recorder

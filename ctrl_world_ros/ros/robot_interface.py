@@ -29,7 +29,10 @@ Recording is on by default (``record_folder``); at start-up the unclosed files a
 left in the record folder are recovered (``recover_episodes``).
 
 The node process around it (start-up, spin, exit status) is
-:mod:`ctrl_world_ros.ros.node_startup`; the topics' QoS :mod:`ctrl_world_ros.ros.topic_qos`.
+:mod:`ctrl_world_ros.ros.node_startup`; the topics' QoS :mod:`ctrl_world_ros.ros.topic_qos`;
+the observation publishers and a step's messages
+:mod:`ctrl_world_ros.ros.observation_outputs`; the recording set-up (the start-up recovery,
+the recorder) :func:`ctrl_world_ros.ros.episode_recorder.open_node_recorder`.
 """
 
 from dataclasses import dataclass
@@ -37,8 +40,6 @@ import threading
 import time
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Type
 
-import cv2
-from geometry_msgs.msg import PoseStamped
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -46,36 +47,33 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, QoSProfile
-from rosgraph_msgs.msg import Clock as ClockMessage
-from sensor_msgs.msg import CameraInfo, Image, JointState
+from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
-import yaml
 
 from ctrl_world_ros.bag.episode_metadata import EpisodeMetadata
 from ctrl_world_ros.bag.qos import output_queue_depth, QosProfile
-from ctrl_world_ros.bag.recovery import recover_folder
 from ctrl_world_ros.robot.actions import CONTROL_HZ, NS_PER_S, step_time_ns
 from ctrl_world_ros.robot.description import gripper_to_finger, RobotDescription
 from ctrl_world_ros.rollout.cancellation import PredictionCancelled
 from ctrl_world_ros.rollout.command_buffer import (
     CommandBuffer, CommandBufferConfig, CommandChunk, CommandResult)
+from ctrl_world_ros.rollout.episode_budget import EpisodeBudget
 from ctrl_world_ros.ros import conversions
-from ctrl_world_ros.ros.episode_recorder import EpisodeRecorder, RecordedTopic
+from ctrl_world_ros.ros.episode_recorder import (
+    EpisodeRecorder, open_node_recorder, RecordedTopic)
 from ctrl_world_ros.ros.job_worker import JobWorker
-from ctrl_world_ros.ros.node_config import (
-    resolve_record_folder, RobotNodeConfig, SetupError, VIEWS)
+from ctrl_world_ros.ros.node_config import RobotNodeConfig
 from ctrl_world_ros.ros.node_startup import declare_config, print_to_stderr, SHUTDOWN_WAIT_S
-from ctrl_world_ros.ros.topic_qos import command_qos, message_type_name, output_qos
+from ctrl_world_ros.ros.observation_outputs import Message, ObservationOutputs
+from ctrl_world_ros.ros.topic_qos import command_qos, message_type_name
 from ctrl_world_ros.ros.warning_throttle import WarningThrottle
 
 POLL_PERIOD_S = 0.02
 """Wall-clock period of the timer that hands closed chunks to the worker."""
 STOP_POLL_S = 0.02
 """Period at which a debug delay (``sampler_step_delay_s``...) checks for shutdown."""
-Message = Any
-"""A ROS message instance."""
 
 
 @dataclass(frozen=True)
@@ -231,8 +229,7 @@ class RobotNode(Node):
         self._episode = 0
         self._episode_summary = ''
         self._episode_start_ns = 0
-        self._planned_steps = 0
-        self._episode_full = False
+        self._budget = EpisodeBudget(config.max_episode_steps)
         self._sim_time_ns: Optional[int] = None
         self._last_finger = 0.0
 
@@ -248,15 +245,9 @@ class RobotNode(Node):
         config = self._config
         topics = config.topics()
         self._topics = topics
-        depth = output_queue_depth(config.chunk_steps)
-        outputs = output_qos(depth)
-        self._image_pubs = [self.create_publisher(Image, name, outputs)
-                            for name in topics.images]
-        self._info_pubs = [self.create_publisher(CameraInfo, name, outputs)
-                           for name in topics.camera_infos]
-        self._joint_pub = self.create_publisher(JointState, topics.joint_states, outputs)
-        self._pose_pub = self.create_publisher(PoseStamped, topics.cartesian_pose, outputs)
-        self._clock_pub = self.create_publisher(ClockMessage, topics.clock, outputs)
+        self._outputs = ObservationOutputs(
+            self, topics, output_queue_depth(config.chunk_steps), self._output_size,
+            self._description, config.image_encoding, self._camera_info)
         self._extra_outputs: List[RecordedTopic] = []
 
         self._command_group = MutuallyExclusiveCallbackGroup()
@@ -279,39 +270,8 @@ class RobotNode(Node):
         if config.idle_clock_period_s > 0:
             self.create_timer(config.idle_clock_period_s, self._repeat_clock,
                               callback_group=MutuallyExclusiveCallbackGroup(), clock=steady)
-        folder = resolve_record_folder(config.record_folder)
-        if folder is not None:
-            if config.recover_episodes:
-                self._recover_unclosed(folder)
-            name = self.get_name()
-            try:
-                self._recorder = EpisodeRecorder(
-                    folder, self._recorded_topics(depth),
-                    attachments={f'{config.NODE_NAME}.yaml': yaml.safe_dump(
-                        {config.NODE_NAME: {'ros__parameters': config.to_parameters()}},
-                        sort_keys=False).encode()}, labeller=name)
-            except OSError as error:
-                raise SetupError(f'cannot record into record_folder {config.record_folder!r} '
-                                 f'({folder}): {error}') from None
-            self.get_logger().info(f'recording every episode to {folder} (record_folder '
-                                   f"{config.record_folder!r}; '' turns recording off)")
-        else:
-            self.get_logger().info("record_folder is '': episodes are not recorded")
-
-    def _recover_unclosed(self, folder) -> None:
-        """Recover the unclosed episode files in ``folder`` and log what happened to each."""
-        results = recover_folder(folder)
-        for result in results:
-            if result.report is not None:
-                self.get_logger().warning(result.describe())
-            elif result.skipped:
-                self.get_logger().info(result.describe())
-            else:
-                self.get_logger().error(result.describe() + ' (left as it is)')
-        if results:
-            recovered = sum(result.report is not None for result in results)
-            self.get_logger().info(f'start-up recovery in {folder}: {recovered} of '
-                                   f'{len(results)} unclosed episode files recovered')
+        self._recorder = open_node_recorder(config, self._recorded_topics(), self.get_name(),
+                                            self.get_logger())
 
     def _subscribe_input(self, msg_type: type, name: str, callback: Callable[[Message], None],
                          qos: QoSProfile) -> None:
@@ -332,15 +292,9 @@ class RobotNode(Node):
                                                  message_type_name(msg_type), recorded))
         return publisher
 
-    def _recorded_topics(self, output_qos_depth: int) -> Tuple[RecordedTopic, ...]:
-        offered = QosProfile(depth=output_qos_depth, reliability='reliable')
-        outputs = [(pub.topic_name, 'sensor_msgs/msg/Image') for pub in self._image_pubs]
-        outputs += [(pub.topic_name, 'sensor_msgs/msg/CameraInfo') for pub in self._info_pubs]
-        outputs += [(self._joint_pub.topic_name, 'sensor_msgs/msg/JointState'),
-                    (self._pose_pub.topic_name, 'geometry_msgs/msg/PoseStamped'),
-                    (self._clock_pub.topic_name, 'rosgraph_msgs/msg/Clock')]
-        recorded = [RecordedTopic(name, msg_type, offered) for name, msg_type in outputs]
-        recorded += self._extra_outputs
+    def _recorded_topics(self) -> Tuple[RecordedTopic, ...]:
+        """Return every topic of the episode files: outputs, extra outputs, then inputs."""
+        recorded = self._outputs.recorded_topics() + self._extra_outputs
         for name, (subscription, qos) in self._subscriptions_by_topic.items():
             recorded.append(RecordedTopic(name, message_type_name(subscription.msg_type), qos))
         return tuple(recorded)
@@ -383,8 +337,7 @@ class RobotNode(Node):
             start_ns = step_time_ns(self._sim_time_ns, 1)
         self._episode_start_ns = start_ns
         self._episode_summary = start.summary
-        self._planned_steps = 0
-        self._episode_full = False
+        self._budget.start_episode()
         first = start.first
         self._last_finger = float(gripper_to_finger(float(first.gripper_position[0])))
         if self._recorder is not None:
@@ -459,7 +412,7 @@ class RobotNode(Node):
             if self._resetting:
                 refusal = 'an episode reset is in progress'
                 self._refused_in_reset += 1
-            elif self._episode_full:
+            elif self._budget.full:
                 refusal = (f'episode {self._episode} reached max_episode_steps='
                            f'{self._config.max_episode_steps}; call ~/reset')
             else:
@@ -517,26 +470,9 @@ class RobotNode(Node):
 
     def _limit_to_episode(self, chunk: CommandChunk) -> Optional[CommandChunk]:
         """Cut ``chunk`` to the steps left before max_episode_steps (lock held)."""
-        limit = self._config.max_episode_steps
-        if not limit:
-            self._planned_steps += chunk.num_steps
-            return chunk
-        left = limit - self._planned_steps
-        if chunk.num_steps > left:
-            dropped = chunk.num_steps - max(left, 0) + self._buffer.clear()
-            self.get_logger().warning(
-                f'episode {self._episode} reached max_episode_steps={limit}: {dropped} '
-                'command steps dropped; further commands are refused until ~/reset')
-            self._episode_full = True
-            if left <= 0:
-                return None
-            chunk = CommandChunk(chunk.velocities[:left], chunk.gripper[:left], chunk.reason)
-        self._planned_steps += chunk.num_steps
-        if self._planned_steps >= limit and not self._episode_full:
-            self._episode_full = True
-            self.get_logger().warning(
-                f'episode {self._episode} reached max_episode_steps={limit}: further commands '
-                'are refused until ~/reset')
+        chunk, warnings = self._budget.take(chunk, self._buffer.clear)
+        for warning in warnings:
+            self.get_logger().warning(f'episode {self._episode} {warning}')
         return chunk
 
     def _call_in_worker(self, function: Callable[[], Any]) -> Any:
@@ -614,22 +550,10 @@ class RobotNode(Node):
                       finger: float, finger_rate: float, pose: np.ndarray, time_ns: int,
                       extra: Any = None) -> None:
         """Publish (and record) one control step's observation, then advance /clock."""
-        config = self._config
-        messages = []
-        for index, (view_name, view, publisher, info_publisher) in enumerate(zip(
-                VIEWS, views, self._image_pubs, self._info_pubs)):
-            frame = f'{view_name}_camera_optical_frame'
-            image = conversions.image_message(self._resize(view), config.image_encoding,
-                                              time_ns, frame)
-            messages.append((publisher, image))
-            messages.append((info_publisher, self._camera_info(index, time_ns, frame)))
-        names = list(self._description.joint_names) + [self._description.gripper_joint_name]
-        messages.append((self._joint_pub, conversions.joint_state_message(
-            names, list(joints) + [finger], list(joint_rates) + [finger_rate], time_ns)))
-        messages.append((self._pose_pub, conversions.pose_message(
-            pose, time_ns, self._description.base_link)))
+        messages = self._outputs.step_messages(views, joints, joint_rates, finger, finger_rate,
+                                               pose, time_ns)
         messages += self._step_messages(extra, time_ns)
-        messages.append((self._clock_pub, conversions.clock_message(time_ns)))
+        messages.append(self._outputs.clock_message(time_ns))
         with self._clock_lock:
             if self._outputs_closed:  # shutting down: the episode file is being closed
                 return
@@ -639,19 +563,12 @@ class RobotNode(Node):
                     self._recorder.record(publisher.topic_name, message, time_ns)
             self._sim_time_ns = time_ns
 
-    def _resize(self, view: np.ndarray) -> np.ndarray:
-        height, width = self._output_size
-        if view.shape[:2] == (height, width):
-            return view
-        shrink = height * width < view.shape[0] * view.shape[1]
-        return cv2.resize(view, (width, height),
-                          interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-
     def _repeat_clock(self) -> None:
         """Repeat the current sim time on /clock (not recorded; time never goes back)."""
         with self._clock_lock:
             if self._sim_time_ns is not None and not self._stop.is_set():
-                self._clock_pub.publish(conversions.clock_message(self._sim_time_ns))
+                publisher, message = self._outputs.clock_message(self._sim_time_ns)
+                publisher.publish(message)
 
     # shutdown
 
