@@ -19,6 +19,8 @@ Example::
     python bench/support_search.py --tasks pick_place stack --seeds 4 --first-seed 500
     python bench/support_search.py --tasks pick_place stack --seeds 40 --first-seed 540 \
         --clearance 0.012
+    python bench/support_search.py --tasks pick_place stack place_on_towel \
+        pick_place_unseen --seeds 40 --first-seed 540 --clearance 0   # docs/results.md
 """
 
 import argparse
