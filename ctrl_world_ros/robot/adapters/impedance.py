@@ -593,7 +593,8 @@ class ImpedanceAdapter(JsonFileAdapter):
         """Positions [B, N, 7] from validated q0 [B, 7] and velocities [B, N, 7]."""
         commands = normalize_joint_velocity(velocities)
         with torch.no_grad():
-            positions, _ = self.simulate(torch.from_numpy(q0), torch.from_numpy(commands))
+            # copies: q0 may be a read-only view of the adapter's history
+            positions, _ = self.simulate(torch.tensor(q0), torch.tensor(commands))
         return positions.numpy()
 
     def _history_inputs(self, history: AdapterHistory) -> Tuple[torch.Tensor, torch.Tensor]:
