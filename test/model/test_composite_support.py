@@ -117,3 +117,40 @@ def test_views_that_agree_at_no_height_drop_the_object_to_the_table(scene):
     valid = np.ones(memory.shape[:3], bool)
     assert support_height(memory, valid, rig.at(flange), rig.on_flange, point[:2], 0.08,
                           0.04) == 0.0
+
+
+def test_a_block_whose_small_top_the_views_disagree_on_still_carries_one_let_go_on_it(scene):
+    """A 4 cm block's top is a pixel or two: one view sees it lit, the other shaded."""
+    rig, point, flange = scene
+    cameras = rig.at(flange)
+    xy = point[:2]
+    edge, size = 0.04, 0.04
+    memory = _box_views(rig, cameras, xy, edge, sides=(20, 60, 150), top=(40, 100, 240))
+    memory[1] = _box_views(rig, cameras, xy, edge, sides=(20, 60, 150), top=(16, 40, 96))[1]
+    valid = np.ones(memory.shape[:3], bool)
+    for above in (0.012, 0.02):  # it lands within 1 cm of the top (the hull reaches higher)
+        landed = support_height(memory, valid, cameras, rig.on_flange, xy, edge + above, size)
+        assert abs(landed - edge) <= 0.01 + 1e-9 and landed < edge + above
+    assert support_height(memory, valid, cameras, rig.on_flange, xy, edge - 0.004,
+                          size) <= edge - 0.004
+    # where the memory holds none of the block, no solid is seen under the object
+    valid[:] = False
+    assert support_height(memory, valid, cameras, rig.on_flange, xy, edge + 0.012, size) == 0.0
+
+
+def test_a_solid_whose_colour_spreads_wide_about_it_is_no_block_under_the_object(scene):
+    """A bowl or a towel: its colour all about the footprint; its hull is not a block's."""
+    rig, point, flange = scene
+    cameras = rig.at(flange)
+    xy = point[:2]
+    edge, size = 0.04, 0.04
+    memory = _box_views(rig, cameras, xy, edge, sides=(20, 60, 150), top=(40, 100, 240))
+    memory[1] = _box_views(rig, cameras, xy, edge, sides=(20, 60, 150), top=(16, 40, 96))[1]
+    valid = np.ones(memory.shape[:3], bool)
+    angles = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
+    for angle in angles:  # the ring the search looks at, 1.5 widths out, half-way up
+        ring = xy + 1.5 * size * np.array([np.cos(angle), np.sin(angle)])
+        for view in (0, 1):
+            (u, v), = _grid_pixels(cameras[view], ring, 0.0, edge / 2)[:1]
+            memory[view, v, u] = (20, 60, 150)
+    assert support_height(memory, valid, cameras, rig.on_flange, xy, edge + 0.012, size) == 0.0

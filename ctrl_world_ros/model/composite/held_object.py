@@ -209,12 +209,14 @@ def _of_colour(image: np.ndarray, colour: np.ndarray) -> np.ndarray:
     colour's, and they are not too dark to tell (RGB sum at least :data:`MIN_BRIGHTNESS`).
     """
     pixels = image.astype(np.float32)
-    total = pixels.sum(axis=-1)
-    target = np.asarray(colour, np.float32)
-    target = target / max(float(target.sum()), 1.0)
-    chroma = pixels / np.maximum(total, 1.0)[..., None]
-    return (np.linalg.norm(chroma - target, axis=-1) < CHROMA_THRESHOLD) & (
-        total >= MIN_BRIGHTNESS)
+    return (np.linalg.norm(chromaticity(pixels) - chromaticity(colour), axis=-1)
+            < CHROMA_THRESHOLD) & (pixels.sum(axis=-1) >= MIN_BRIGHTNESS)
+
+
+def chromaticity(colours: np.ndarray) -> np.ndarray:
+    """Return [..., 3] float ``colours`` [..., 3] (RGB, any scale) over their sum (0 stays 0)."""
+    colours = np.asarray(colours, np.float32)
+    return colours / np.maximum(colours.sum(axis=-1, keepdims=True), 1.0)
 
 
 def _shifted(image: np.ndarray, offset: np.ndarray) -> np.ndarray:

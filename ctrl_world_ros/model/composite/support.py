@@ -7,12 +7,13 @@ release (:mod:`~ctrl_world_ros.model.composite.held_object`); scored on simulato
 by ``bench/support_search.py``. Plain numpy + OpenCV.
 """
 
-from typing import Sequence
+from typing import Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
 
-from ctrl_world_ros.model.composite.held_object import COLOUR_THRESHOLD, disk, EXTENT
+from ctrl_world_ros.model.composite.held_object import (
+    CHROMA_THRESHOLD, chromaticity, COLOUR_THRESHOLD, disk, EXTENT)
 from ctrl_world_ros.robot.camera import CameraCalibration, project_points
 
 SUPPORT_STEP = 0.005
@@ -56,6 +57,37 @@ TOP_PEAK = 10.0
 """How much more (mean RGB distance) the views must disagree somewhere between the lowest
 surface and a solid's top (inside the solid they see different faces) than on the top."""
 
+HULL_FRACTION = 0.75
+"""Share of the footprint's points that both fixed views must see on something other than
+the table around them for a height to be inside a solid's visual hull."""
+
+HULL_ALIKE = 0.5
+"""Share of the footprint's points that must also be of one chromaticity in both views (the
+same object, lit or shaded) for a height to be inside a solid's hull: less than all, as
+near the top the points by its edge blend with what lies behind it in one view."""
+
+HULL_START = 0.015
+"""Height (m) by which the run of heights inside a solid's hull must have begun: at the
+table the footprint's outer points blend with the table and the solid's shadow."""
+
+HULL_OVERSHOOT = 0.005
+"""How far below the highest height inside a solid's hull (m) its top is taken: two views
+see a box's hull reach above its top (about 0.5 cm for a 4 cm block, up to 1.5 cm for a
+5.5 cm one; the object let go caps it)."""
+
+HULL_KEEP = 0.6
+"""Share of a solid's hull top (its height) above which the surface the views agree on is
+taken for the solid's own top and kept (below it, they agree on the table beside it)."""
+
+HULL_RING = 1.5
+"""Radius of the ring about the footprint, times the object's width, whose points must not
+show the solid's colour in both views: a bowl or a towel spreads wider than a block, and
+its hull is no solid under the object."""
+
+RING_ALIKE = 0.25
+"""Share of the ring's points showing the solid's colour in both views at which its hull
+is taken for something wide (a bowl, a towel), not a solid under the object."""
+
 
 def support_height(memory: np.ndarray, memory_valid: np.ndarray,
                    cameras: Sequence[CameraCalibration], on_flange: Sequence[bool],
@@ -86,6 +118,12 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     :data:`FLAT_ABOVE` up: a textureless one, such as a white bowl's inside clipped to
     white, where that view cannot tell the heights apart).
 
+    The top of a narrow solid that way is small at the model size (a 4 cm block's is one or
+    two pixels, blended with its edges), so the views can disagree on it: where the surface
+    so found lies below :data:`HULL_KEEP` of the height of a solid's visual hull that
+    reaches up to within :data:`TOP_WINDOW` of ``highest`` (:func:`_hull_top`), the object
+    lands on that solid, :data:`HULL_OVERSHOOT` below its hull top, never above ``highest``.
+
     Args:
         memory: [V, H, W, 3] uint8 the background memory.
         memory_valid: [V, H, W] bool where it holds a pixel.
@@ -100,12 +138,27 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     views = [view for view in range(len(cameras)) if not on_flange[view]][:2]
     if len(views) < 2:
         return 0.0
-    height, width = memory.shape[1:3]
+    xy = np.asarray(xy, np.float64)[:2]
     offsets = np.linspace(-size / 4.0, size / 4.0, 5)
-    grid = np.stack(np.meshgrid(offsets, offsets), axis=-1).reshape(-1, 2) + np.asarray(
-        xy, np.float64)[:2]
+    grid = np.stack(np.meshgrid(offsets, offsets), axis=-1).reshape(-1, 2) + xy
     reach = max(float(highest), 0.0)
     levels = np.arange(0.0, reach + TOP_ABOVE + 1e-9, SUPPORT_STEP)
+    found = _agreed_surface(memory, memory_valid, cameras, views, grid, xy, levels, reach, size)
+    solid = _hull_top(memory, memory_valid, cameras, views, grid, xy, levels, size)
+    if solid is not None and solid >= reach - TOP_WINDOW - 1e-9 and found < HULL_KEEP * solid:
+        return min(solid - HULL_OVERSHOOT, reach)
+    return found
+
+
+def _agreed_surface(memory: np.ndarray, memory_valid: np.ndarray,
+                    cameras: Sequence[CameraCalibration], views: Sequence[int],
+                    grid: np.ndarray, xy: np.ndarray, levels: np.ndarray, reach: float,
+                    size: float) -> float:
+    """Return the surface the two ``views`` agree on below ``reach`` m (see support_height).
+
+    ``grid`` [N, 2] is the footprint's points, ``levels`` [L] the heights searched, m.
+    """
+    height, width = memory.shape[1:3]
     disagreement, pixels, seen_colours = [], [], []
     for level in levels:
         points = np.concatenate([grid, np.full((len(grid), 1), level)], axis=1)
@@ -149,7 +202,7 @@ def support_height(memory: np.ndarray, memory_valid: np.ndarray,
     if lowest < top and disagreement[top] <= least + TOP_MARGIN and \
             disagreement[lowest:top].max() >= disagreement[top] + TOP_PEAK and all(
                 _seen_on_an_object(memory[view], cameras[view], pixels[top][index],
-                                   np.append(np.asarray(xy, np.float64)[:2], levels[top]), size)
+                                   np.append(xy, levels[top]), size)
                 for index, view in enumerate(views)):
         return min(_evidenced(top, levels, seen_colours), reach)  # it does not rise
     return _evidenced(lowest, levels, seen_colours)
@@ -192,11 +245,87 @@ def _seen_on_an_object(image: np.ndarray, camera: CameraCalibration, uv: np.ndar
     :data:`COLOUR_THRESHOLD`, as an object's pixels do in
     :func:`~ctrl_world_ros.model.composite.held_object.find_held_object`.
     """
-    height, width = image.shape[:2]
-    centre, depth = project_points(camera, point)
-    radius = EXTENT * camera.fx * size / max(float(depth), 1e-3)
-    region = disk((height, width), centre, radius)
-    background = cv2.inpaint(image, region.astype(np.uint8), 3, cv2.INPAINT_TELEA)
+    background = _table_around(image, camera, point, size)
     distance = np.linalg.norm(image[uv[:, 1], uv[:, 0]].astype(np.float32)
                               - background[uv[:, 1], uv[:, 0]].astype(np.float32), axis=-1)
     return bool(np.median(distance) > COLOUR_THRESHOLD)
+
+
+def _table_around(image: np.ndarray, camera: CameraCalibration, point: np.ndarray,
+                  size: float) -> np.ndarray:
+    """Return ``image`` [H, W, 3] inpainted over a disk about ``point`` [3]'s projection.
+
+    The disk's radius is :data:`EXTENT` times ``size`` m at the point's depth: what the
+    view would show there without the objects near the point (the table around them).
+    """
+    centre, depth = project_points(camera, point)
+    radius = EXTENT * camera.fx * size / max(float(depth), 1e-3)
+    region = disk(image.shape[:2], centre, radius)
+    return cv2.inpaint(image, region.astype(np.uint8), 3, cv2.INPAINT_TELEA)
+
+
+def _hull_top(memory: np.ndarray, memory_valid: np.ndarray,
+              cameras: Sequence[CameraCalibration], views: Sequence[int], grid: np.ndarray,
+              xy: np.ndarray, levels: np.ndarray, size: float) -> Optional[float]:
+    """Return the highest of ``levels`` [L] (m) inside a narrow solid under ``grid``, or None.
+
+    A height is inside the solid's visual hull where at least :data:`HULL_FRACTION` of the
+    footprint's points ``grid`` [N, 2] are, in both ``views``, on something other than the
+    table around them (:func:`_table_around`), and :data:`HULL_ALIKE` of them also of one
+    chromaticity in both. The run of
+    such heights must begin by :data:`HULL_START` and end below the last level (the views
+    must see the solid end). None as well where the solid's colour (at half its height)
+    spreads to :data:`RING_ALIKE` of a ring :data:`HULL_RING` times ``size`` about ``xy``
+    in both views: a bowl or a towel, whose inside or top the views agree on.
+    """
+    height, width = memory.shape[1:3]
+    tables = [_table_around(memory[view], cameras[view], np.append(xy, levels[-1] / 2.0), size)
+              for view in views]
+
+    def colours(view: int, points: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        uv = np.round(project_points(cameras[view], points)[0]).astype(int)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+        uv = np.clip(uv, 0, [width - 1, height - 1])
+        return memory[view][uv[:, 1], uv[:, 0]].astype(np.float32), inside & memory_valid[
+            view][uv[:, 1], uv[:, 0]]
+
+    inside_hull = []
+    for level in levels:
+        points = np.concatenate([grid, np.full((len(grid), 1), level)], axis=1)
+        (first, seen_first), (second, seen_second) = (colours(view, points) for view in views)
+        on_object = seen_first & seen_second
+        for index, (colour, view) in enumerate(((first, views[0]), (second, views[1]))):
+            table = _pixels_at(tables[index], cameras[view], points)
+            on_object &= np.linalg.norm(colour - table, axis=-1) > COLOUR_THRESHOLD
+        alike = np.linalg.norm(chromaticity(first) - chromaticity(second),
+                               axis=-1) < CHROMA_THRESHOLD
+        inside_hull.append(on_object.mean() >= HULL_FRACTION
+                           and (on_object & alike).mean() >= HULL_ALIKE)
+    starts = np.flatnonzero(np.asarray(inside_hull) & (levels <= HULL_START + 1e-9))
+    if not len(starts):
+        return None
+    top = int(starts[0])
+    while top + 1 < len(levels) and inside_hull[top + 1]:
+        top += 1
+    if top == len(levels) - 1:
+        return None
+    middle = np.concatenate([grid, np.full((len(grid), 1), levels[top] / 2.0)], axis=1)
+    angles = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
+    around = HULL_RING * size * np.stack([np.cos(angles), np.sin(angles)], axis=-1)
+    ring = np.concatenate([xy + around, np.full((len(angles), 1), levels[top] / 2.0)], axis=1)
+    spread = np.ones(len(ring), bool)
+    for view in views:
+        solid_colour = chromaticity(colours(view, middle)[0]).mean(axis=0)
+        spread &= np.linalg.norm(chromaticity(colours(view, ring)[0]) - solid_colour,
+                                 axis=-1) < CHROMA_THRESHOLD
+    if spread.mean() >= RING_ALIKE:
+        return None
+    return float(levels[top])
+
+
+def _pixels_at(image: np.ndarray, camera: CameraCalibration, points: np.ndarray) -> np.ndarray:
+    """Return [N, 3] float the colours of ``image`` [H, W, 3] where ``points`` [N, 3] project."""
+    height, width = image.shape[:2]
+    uv = np.clip(np.round(project_points(camera, points)[0]).astype(int), 0,
+                 [width - 1, height - 1])
+    return image[uv[:, 1], uv[:, 0]].astype(np.float32)
