@@ -19,7 +19,7 @@ import difflib
 import json
 import math
 import types
-from typing import Any, Callable, Dict, Mapping, Optional, Tuple
+from typing import Any, Callable, Dict, Mapping, Optional, Tuple, Type, TypeVar
 
 from ctrl_world_ros.model.droid_stats import DROID_POSE_P01, DROID_POSE_P99
 
@@ -83,8 +83,25 @@ def _check_keys(cls: type, data: Mapping[str, Any], extra: Tuple[str, ...] = ())
         raise ValueError(f'unknown {cls.__name__} keys {unknown}; known: {sorted(known)}')
 
 
+_Flat = TypeVar('_Flat', bound='_FlatConfig')
+
+
+class _FlatConfig:
+    """The dict round trip of a config dataclass of plain-valued fields (no nested config)."""
+
+    def to_dict(self) -> Dict[str, Any]:
+        """Return a JSON-ready dict (lists for tuples)."""
+        return _plain(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls: Type[_Flat], data: Mapping[str, Any]) -> _Flat:
+        """Build from :meth:`to_dict` output; unknown keys raise ValueError."""
+        _check_keys(cls, data)
+        return cls(**data)
+
+
 @dataclasses.dataclass(frozen=True)
-class UNetConfig:
+class UNetConfig(_FlatConfig):
     """Constructor arguments of diffusers' ``UNetSpatioTemporalConditionModel``.
 
     The defaults are diffusers' defaults, i.e. the SVD img2vid UNet (1.525 B parameters).
@@ -163,19 +180,9 @@ class UNetConfig:
         """Keyword arguments for ``UNetSpatioTemporalConditionModel(**kwargs)``."""
         return dataclasses.asdict(self)
 
-    def to_dict(self) -> Dict[str, Any]:
-        """Return a JSON-ready dict (lists for tuples)."""
-        return _plain(dataclasses.asdict(self))
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> 'UNetConfig':
-        """Build from :meth:`to_dict` output; unknown keys raise ValueError."""
-        _check_keys(cls, data)
-        return cls(**data)
-
 
 @dataclasses.dataclass(frozen=True)
-class VAEConfig:
+class VAEConfig(_FlatConfig):
     """The per-view frame autoencoder.
 
     ``kind='svd_temporal'`` builds diffusers' ``AutoencoderKLTemporalDecoder`` (the SVD VAE,
@@ -224,16 +231,6 @@ class VAEConfig:
     def downsample_factor(self) -> int:
         """Pixels per latent cell along each image axis."""
         return 2 ** (len(self.block_out_channels) - 1)
-
-    def to_dict(self) -> Dict[str, Any]:
-        """Return a JSON-ready dict (lists for tuples)."""
-        return _plain(dataclasses.asdict(self))
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> 'VAEConfig':
-        """Build from :meth:`to_dict` output; unknown keys raise ValueError."""
-        _check_keys(cls, data)
-        return cls(**data)
 
 
 @dataclasses.dataclass(frozen=True)
