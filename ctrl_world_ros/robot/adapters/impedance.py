@@ -55,6 +55,7 @@ The parameters (a few per joint, about 50 in all) are fit on DROID episodes by
 """
 
 from dataclasses import asdict, dataclass
+from functools import partial
 import math
 from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
@@ -65,7 +66,7 @@ from ctrl_world_ros.robot.actions import (ARM_DOF, CONTROL_HZ, MAX_JOINT_DELTA_R
                                           normalize_joint_velocity)
 from ctrl_world_ros.robot.adapters.base import AdapterHistory, CHUNK_STEPS
 from ctrl_world_ros.robot.adapters.json_file import JsonFileAdapter
-from ctrl_world_ros.robot.adapters.tracking import flange_frame, FlangeFrame
+from ctrl_world_ros.robot.adapters.tracking import flange_frame, FlangeFrame, simulate_chunks
 from ctrl_world_ros.robot.episode import RecordedEpisode
 from ctrl_world_ros.robot.kinematics import ForwardKinematics
 
@@ -578,16 +579,8 @@ class ImpedanceAdapter(JsonFileAdapter):
         starts with the warm-up from rest; ``disturbance`` [M, 7] or None: a constant
         external joint torque.
         """
-        out = []
-        start = q0
-        for first in range(0, commands.shape[1], CHUNK_STEPS):
-            with torch.no_grad():
-                frame = flange_frame(self._fk, start.detach())
-            block = commands[:, first:first + CHUNK_STEPS]
-            positions, state = self.model(start, block, frame, state, disturbance)
-            out.append(positions)
-            start = positions[:, -1]
-        return torch.cat(out, dim=1), state
+        return simulate_chunks(self._fk, q0, commands,
+                               partial(self.model, disturbance=disturbance), state)
 
     def _predict(self, q0: np.ndarray, velocities: np.ndarray) -> np.ndarray:
         """Positions [B, N, 7] from validated q0 [B, 7] and velocities [B, N, 7]."""

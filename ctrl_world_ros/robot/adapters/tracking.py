@@ -23,7 +23,7 @@ the result is saved as readable JSON.
 """
 
 from dataclasses import asdict, dataclass, field
-from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple, TypeVar
 
 import numpy as np
 import torch
@@ -174,6 +174,31 @@ def flange_frame(fk: ForwardKinematics, q: torch.Tensor) -> FlangeFrame:
                            skew[..., 1, 0] - skew[..., 0, 1]], dim=-1) / 2
     jacobian = torch.cat([linear, angular], dim=-1).transpose(1, 2)
     return FlangeFrame(jacobian, centre[:, :3, 2])
+
+
+_State = TypeVar('_State')
+
+
+def simulate_chunks(fk: ForwardKinematics, q0: torch.Tensor, commands: torch.Tensor,
+                    model: Callable[[torch.Tensor, torch.Tensor, FlangeFrame, Optional[_State]],
+                                    Tuple[torch.Tensor, _State]],
+                    state: Optional[_State] = None) -> Tuple[torch.Tensor, Optional[_State]]:
+    """Run ``model`` chunk by chunk over commands [M, N, 7] from q0 [M, 7] (torch).
+
+    Each 15-step chunk starts at the last predicted position, with the flange frame
+    (Jacobian, no gradient) at that position; ``model(start, chunk, frame, state)`` returns
+    the chunk's positions [M, n, 7] and the state the next chunk starts from. Returns
+    positions [M, N, 7] and the final state.
+    """
+    out = []
+    start = q0
+    for first in range(0, commands.shape[1], CHUNK_STEPS):
+        with torch.no_grad():
+            frame = flange_frame(fk, start.detach())
+        positions, state = model(start, commands[:, first:first + CHUNK_STEPS], frame, state)
+        out.append(positions)
+        start = positions[:, -1]
+    return torch.cat(out, dim=1), state
 
 
 class TrackingModel(torch.nn.Module):
@@ -328,17 +353,7 @@ class TrackingAdapter(JsonFileAdapter):
 
     def simulate(self, q0: torch.Tensor, velocities: torch.Tensor) -> torch.Tensor:
         """Differentiable positions [M, N, 7] from q0 [M, 7], velocities [M, N, 7] (torch)."""
-        history = None
-        out = []
-        start = q0
-        for first in range(0, velocities.shape[1], CHUNK_STEPS):
-            with torch.no_grad():
-                frame = flange_frame(self._fk, start.detach())
-            block = velocities[:, first:first + CHUNK_STEPS]
-            positions, history = self.model(start, block, frame, history)
-            out.append(positions)
-            start = positions[:, -1]
-        return torch.cat(out, dim=1)
+        return simulate_chunks(self._fk, q0, velocities, self.model)[0]
 
     def _predict(self, q0: np.ndarray, velocities: np.ndarray) -> np.ndarray:
         """Positions [B, N, 7] from validated q0 [B, 7] and velocities [B, N, 7]."""
