@@ -684,21 +684,13 @@ class ImpedanceAdapter(JsonFileAdapter):
         }
 
     @classmethod
-    def from_json(cls, data: dict, source: str = 'impedance adapter') -> 'ImpedanceAdapter':
-        """Build from :meth:`to_json` output.
-
-        Raises:
-            ValueError: not an impedance-adapter description, or malformed.
-
-        """
-        cls.check_json(data, source)
+    def _from_json_fields(cls, data: dict, source: str) -> 'ImpedanceAdapter':
+        """Build from the config, parameters, gripper and history (absent: none) fields."""
         try:
             model = ImpedanceModel(ImpedanceConfig(**data['config']))
             model.load_parameters_dict(data['parameters'])
             gripper = GripperModel(**data['gripper'])
             history = HistoryConfig(**data.get('history', {}))  # absent: no history
-        except (KeyError, TypeError) as error:
-            raise ValueError(f'{source}: malformed impedance adapter ({error})') from error
         except ValueError as error:
             raise ValueError(f'{source}: {error}') from error
         return cls(model, data.get('metadata'), gripper=gripper, history=history)

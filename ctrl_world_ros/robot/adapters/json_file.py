@@ -3,13 +3,13 @@
 A file holds one JSON object: the ``format`` and ``version`` fields naming the adapter
 kind and its layout, the kind's own fields, then the free-form fit ``metadata``.
 :class:`JsonFileAdapter` writes, reads and checks that frame; each kind says what goes
-inside it (:meth:`JsonFileAdapter._json_fields`, :meth:`JsonFileAdapter.from_json`).
+inside it (:meth:`JsonFileAdapter._json_fields`, :meth:`JsonFileAdapter._from_json_fields`).
 """
 
 import abc
 import json
 from pathlib import Path
-from typing import Type, TypeVar, Union
+from typing import Optional, Type, TypeVar, Union
 
 from ctrl_world_ros.robot.adapters.base import JointVelocityAdapter
 
@@ -40,8 +40,8 @@ class JsonFileAdapter(JointVelocityAdapter):
 
     @classmethod
     @abc.abstractmethod
-    def from_json(cls: Type[_Adapter], data: dict, source: str) -> _Adapter:
-        """Build from :meth:`to_json` output (``source`` names it in messages)."""
+    def _from_json_fields(cls: Type[_Adapter], data: dict, source: str) -> _Adapter:
+        """Build from the kind's fields of checked ``data`` (KeyError, TypeError: malformed)."""
 
     def to_json(self) -> dict:
         """Return the JSON-ready description: format, version, the kind's fields, metadata."""
@@ -76,6 +76,21 @@ class JsonFileAdapter(JointVelocityAdapter):
         if data.get('version') != cls.file_version:
             raise ValueError(f'{source}: unsupported version {data.get("version")!r} '
                              f'(expected {cls.file_version})')
+
+    @classmethod
+    def from_json(cls: Type[_Adapter], data: dict, source: Optional[str] = None) -> _Adapter:
+        """Build from :meth:`to_json` output (``source`` names it in messages; default: the kind).
+
+        Raises:
+            ValueError: not a description of this kind (:meth:`check_json`), or malformed.
+
+        """
+        source = cls.file_kind if source is None else source
+        cls.check_json(data, source)
+        try:
+            return cls._from_json_fields(data, source)
+        except (KeyError, TypeError) as error:
+            raise ValueError(f'{source}: malformed {cls.file_kind} ({error})') from error
 
     @classmethod
     def load(cls: Type[_Adapter], path: PathLike) -> _Adapter:

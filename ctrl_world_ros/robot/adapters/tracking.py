@@ -369,21 +369,12 @@ class TrackingAdapter(JsonFileAdapter):
         }
 
     @classmethod
-    def from_json(cls, data: dict, source: str = 'tracking adapter') -> 'TrackingAdapter':
-        """Build from :meth:`to_json` output.
-
-        Raises:
-            ValueError: not a tracking-adapter description, or malformed.
-
-        """
-        cls.check_json(data, source)
-        try:
-            config = dict(data['config'])
-            config['knots'] = tuple(config.get('knots', ()))
-            model = TrackingModel(TrackingConfig(**config))
-            model.load_parameters_dict(data['parameters'])
-        except (KeyError, TypeError) as error:
-            raise ValueError(f'{source}: malformed tracking adapter ({error})') from error
+    def _from_json_fields(cls, data: dict, source: str) -> 'TrackingAdapter':
+        """Build from the config and parameters fields."""
+        config = dict(data['config'])
+        config['knots'] = tuple(config.get('knots', ()))
+        model = TrackingModel(TrackingConfig(**config))
+        model.load_parameters_dict(data['parameters'])
         return cls(model, data.get('metadata'))
 
     @classmethod
