@@ -119,14 +119,28 @@ def test_views_that_agree_at_no_height_drop_the_object_to_the_table(scene):
                           0.04) == 0.0
 
 
+SMALL_BLOCK = 0.04
+"""Edge of the simulator's small block, m."""
+
+BLUE_SIDES = (20, 60, 150)
+
+
+def _small_block_lit_and_shaded(rig, cameras, xy):
+    """Return a memory [3, 96, 160, 3]: a small blue block, its top lit in one view, shaded in one.
+
+    A 4 cm block's top is a pixel or two at the model size and blends with its edges, so
+    the views disagree on it (the same chromaticity, other brightness).
+    """
+    memory = _box_views(rig, cameras, xy, SMALL_BLOCK, sides=BLUE_SIDES, top=(40, 100, 240))
+    memory[1] = _box_views(rig, cameras, xy, SMALL_BLOCK, sides=BLUE_SIDES, top=(16, 40, 96))[1]
+    return memory
+
+
 def test_a_block_whose_small_top_the_views_disagree_on_still_carries_one_let_go_on_it(scene):
-    """A 4 cm block's top is a pixel or two: one view sees it lit, the other shaded."""
     rig, point, flange = scene
     cameras = rig.at(flange)
-    xy = point[:2]
-    edge, size = 0.04, 0.04
-    memory = _box_views(rig, cameras, xy, edge, sides=(20, 60, 150), top=(40, 100, 240))
-    memory[1] = _box_views(rig, cameras, xy, edge, sides=(20, 60, 150), top=(16, 40, 96))[1]
+    xy, edge, size = point[:2], SMALL_BLOCK, 0.04
+    memory = _small_block_lit_and_shaded(rig, cameras, xy)
     valid = np.ones(memory.shape[:3], bool)
     for above in (0.012, 0.02):  # it lands within 1 cm of the top (the hull reaches higher)
         landed = support_height(memory, valid, cameras, rig.on_flange, xy, edge + above, size)
@@ -142,15 +156,12 @@ def test_a_solid_whose_colour_spreads_wide_about_it_is_no_block_under_the_object
     """A bowl or a towel: its colour all about the footprint; its hull is not a block's."""
     rig, point, flange = scene
     cameras = rig.at(flange)
-    xy = point[:2]
-    edge, size = 0.04, 0.04
-    memory = _box_views(rig, cameras, xy, edge, sides=(20, 60, 150), top=(40, 100, 240))
-    memory[1] = _box_views(rig, cameras, xy, edge, sides=(20, 60, 150), top=(16, 40, 96))[1]
+    xy, edge, size = point[:2], SMALL_BLOCK, 0.04
+    memory = _small_block_lit_and_shaded(rig, cameras, xy)
     valid = np.ones(memory.shape[:3], bool)
-    angles = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
-    for angle in angles:  # the ring the search looks at, 1.5 widths out, half-way up
-        ring = xy + 1.5 * size * np.array([np.cos(angle), np.sin(angle)])
+    for angle in np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False):
+        ring = xy + 1.5 * size * np.array([np.cos(angle), np.sin(angle)])  # 1.5 widths out
         for view in (0, 1):
-            (u, v), = _grid_pixels(cameras[view], ring, 0.0, edge / 2)[:1]
-            memory[view, v, u] = (20, 60, 150)
+            (u, v), = _grid_pixels(cameras[view], ring, 0.0, edge / 2)[:1]  # half-way up
+            memory[view, v, u] = BLUE_SIDES
     assert support_height(memory, valid, cameras, rig.on_flange, xy, edge + 0.012, size) == 0.0
