@@ -160,7 +160,7 @@ def test_a_solid_whose_colour_spreads_wide_about_it_is_no_block_under_the_object
     memory = _small_block_lit_and_shaded(rig, cameras, xy)
     valid = np.ones(memory.shape[:3], bool)
     for angle in np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False):
-        ring = xy + 1.5 * size * np.array([np.cos(angle), np.sin(angle)])  # 1.5 widths out
+        ring = xy + 0.06 * np.array([np.cos(angle), np.sin(angle)])  # 6 cm out
         for view in (0, 1):
             (u, v), = _grid_pixels(cameras[view], ring, 0.0, edge / 2)[:1]  # half-way up
             memory[view, v, u] = BLUE_SIDES

@@ -79,10 +79,12 @@ HULL_KEEP = 0.6
 """Share of a solid's hull top (its height) above which the surface the views agree on is
 taken for the solid's own top and kept (below it, they agree on the table beside it)."""
 
-HULL_RING = 1.5
-"""Radius of the ring about the footprint, times the object's width, whose points must not
-show the solid's colour in both views: a bowl or a towel spreads wider than a block, and
-its hull is no solid under the object."""
+HULL_RING = 0.06
+"""Radius (m) of the ring about the footprint whose points must not show the solid's colour
+in both views: wider than a block the object can stand on (the simulator's are 4 and 5.5 cm
+across, and a policy lets go up to 2 cm off its middle), narrower than a bowl's inside or a
+towel, whose hull is no solid under the object. Not scaled with the object let go: its
+width is estimated at the grasp and can be half again too large."""
 
 RING_ALIKE = 0.25
 """Share of the ring's points showing the solid's colour in both views at which its hull
@@ -275,8 +277,8 @@ def _hull_top(memory: np.ndarray, memory_valid: np.ndarray,
     chromaticity in both. The run of
     such heights must begin by :data:`HULL_START` and end below the last level (the views
     must see the solid end). None as well where the solid's colour (at half its height)
-    spreads to :data:`RING_ALIKE` of a ring :data:`HULL_RING` times ``size`` about ``xy``
-    in both views: a bowl or a towel, whose inside or top the views agree on.
+    spreads to :data:`RING_ALIKE` of a ring :data:`HULL_RING` about ``xy`` in both views:
+    a bowl or a towel, whose inside or top the views agree on.
     """
     height, width = memory.shape[1:3]
     tables = [_table_around(memory[view], cameras[view], np.append(xy, levels[-1] / 2.0), size)
@@ -311,7 +313,7 @@ def _hull_top(memory: np.ndarray, memory_valid: np.ndarray,
         return None
     middle = np.concatenate([grid, np.full((len(grid), 1), levels[top] / 2.0)], axis=1)
     angles = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
-    around = HULL_RING * size * np.stack([np.cos(angles), np.sin(angles)], axis=-1)
+    around = HULL_RING * np.stack([np.cos(angles), np.sin(angles)], axis=-1)
     ring = np.concatenate([xy + around, np.full((len(angles), 1), levels[top] / 2.0)], axis=1)
     spread = np.ones(len(ring), bool)
     for view in views:
