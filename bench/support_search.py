@@ -10,8 +10,11 @@ beside each block, clear of the other objects (the table: a neighbour must not b
 for a support) up to ``--highest`` m, or with ``--clearance C`` from where the scripted
 expert lets an object go (its bottom C above the surface, or above the bowl's rim by
 1 cm + C; a negative C: the object's bottom estimated below it), and compares with the
-simulator's object state (used for scoring only). Prints one JSON line per surface and a
-last one with the summary: how many were found within ``--tolerance`` m, the mean
+simulator's object state (used for scoring only). ``--object-width`` sets the width of
+the object let go (the layer's estimate at the grasp, which runs up to 6 cm for a 4 cm
+block) and ``--off-centre D`` searches D m from each block's middle, in a direction drawn
+per block (a policy does not let go exactly above it). Prints one JSON line per surface
+and a last one with the summary: how many were found within ``--tolerance`` m, the mean
 absolute error, by kind (bowl, block, towel, table).
 
 Example::
@@ -21,6 +24,9 @@ Example::
         --clearance 0.012
     python bench/support_search.py --tasks pick_place stack place_on_towel \
         pick_place_unseen --seeds 40 --first-seed 540 --clearance 0   # docs/results.md
+    python bench/support_search.py --tasks pick_place stack place_on_towel \
+        pick_place_unseen --seeds 40 --first-seed 600 --clearance 0.012 \
+        --object-width 0.06 --off-centre 0.005   # as in imagination (session 18)
 """
 
 import argparse
@@ -55,6 +61,9 @@ BESIDE = 0.06
 CLEAR = 0.05
 """How far (m) the table point beside a block must be from every other object's centre."""
 
+OBJECT_WIDTH = 0.045
+"""Default width of the object let go, m (the search's footprint is half of it across)."""
+
 
 def _table_beside(xy: np.ndarray, others: np.ndarray) -> Optional[np.ndarray]:
     """Return a table point [2] :data:`BESIDE` from ``xy`` clear of ``others`` [N, 2]."""
@@ -65,7 +74,7 @@ def _table_beside(xy: np.ndarray, others: np.ndarray) -> Optional[np.ndarray]:
     return None
 
 
-def surfaces(env: DroidSimEnv):
+def surfaces(env: DroidSimEnv, width: float = OBJECT_WIDTH):
     """Yield (name, kind, xy [2], true surface height m, object width m) of the scene.
 
     Kinds: ``bowl`` (its floor), ``block`` (its top), ``towel`` (its top), ``table`` (the
@@ -76,14 +85,14 @@ def surfaces(env: DroidSimEnv):
     centres = {name: pose[:2] for name, pose in objects.items() if name != 'towel'}
     for name, pose in objects.items():
         if name == 'towel':
-            yield name, 'towel', pose[:2], TOWEL_TOP, 0.045
+            yield name, 'towel', pose[:2], TOWEL_TOP, width
         elif name == 'bowl':
-            yield name, 'bowl', pose[:2], BOWL_FLOOR, 0.045
+            yield name, 'bowl', pose[:2], BOWL_FLOOR, width
         else:
-            yield name, 'block', pose[:2], 2.0 * pose[2], 0.045
+            yield name, 'block', pose[:2], 2.0 * pose[2], width
             point = _table_beside(pose[:2], np.array(list(centres.values())))
             if point is not None:
-                yield f'table beside {name}', 'table', point, 0.0, 0.045
+                yield f'table beside {name}', 'table', point, 0.0, width
 
 
 def main() -> None:
@@ -101,7 +110,13 @@ def main() -> None:
                              'object (instead of --highest)')
     parser.add_argument('--tolerance', type=float, default=0.01, help='m')
     parser.add_argument('--config', default='default', help='model config (its view size)')
+    parser.add_argument('--object-width', type=float, default=OBJECT_WIDTH,
+                        help='width of the object let go, m')
+    parser.add_argument('--off-centre', type=float, default=0.0,
+                        help='search this far (m) from the middle of each block, in a direction '
+                             'drawn per block (seeded)')
     args = parser.parse_args()
+    directions = np.random.default_rng(0)
     config = get_composite_config(args.config)
     width, height = config.view_width, config.view_height
     env = DroidSimEnv(DroidSimConfig())
@@ -114,7 +129,10 @@ def main() -> None:
                                          interpolation=cv2.INTER_AREA)
                               for name in env.config.views])
             valid = np.ones(views.shape[:3], bool)
-            for name, kind, xy, truth, size in surfaces(env):
+            for name, kind, xy, truth, size in surfaces(env, args.object_width):
+                angle = directions.uniform(0.0, 2.0 * np.pi)
+                if kind == 'block':
+                    xy = xy + args.off_centre * np.array([np.cos(angle), np.sin(angle)])
                 highest = args.highest
                 if args.clearance is not None:
                     put_on = BOWL_RIM + 0.01 if kind == 'bowl' else truth
