@@ -24,7 +24,8 @@ change gate. Here the robot's own knowledge moves it:
   (:func:`~ctrl_world_ros.model.composite.support.support_height`:
   the lowest height at which the two fixed views agree on the colours over the middle of
   its footprint, the table or a bowl's floor; or, near the object let go, the top of a
-  solid whose faces the views see differently, a block it is stacked on), the
+  solid whose faces the views see differently, or of a narrow solid both views see under
+  it (its visual hull): a block it is stacked on), the
   background memory takes it there, and the later frames show it there in front of all
   but the arm until the next grasp.
 
