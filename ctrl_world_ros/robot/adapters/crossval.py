@@ -33,9 +33,9 @@ from ctrl_world_ros.robot.adapters.blend import (BlendAdapter, BlendConfig,
 from ctrl_world_ros.robot.adapters.chunks import extract_chunks
 from ctrl_world_ros.robot.adapters.evaluation import (closed_loop_chunks, CLOSED_LOOP_METRICS,
                                                       score_adapter, score_closed_loop)
-from ctrl_world_ros.robot.adapters.impedance import (gripper_chunks, HISTORY_CANDIDATES,
-                                                     HistoryConfig, ImpedanceAdapter,
-                                                     ImpedanceConfig)
+from ctrl_world_ros.robot.adapters.gripper import gripper_chunks
+from ctrl_world_ros.robot.adapters.impedance import (HISTORY_CANDIDATES, HistoryConfig,
+                                                     ImpedanceAdapter, ImpedanceConfig)
 from ctrl_world_ros.robot.adapters.impedance_fit import (fit_impedance, ImpedanceFitConfig,
                                                          select_history)
 from ctrl_world_ros.robot.adapters.mlp import MLPConfig, MLPTrainConfig, train_mlp

@@ -21,8 +21,9 @@ import torch
 from ctrl_world_ros.robot.actions import MAX_JOINT_DELTA_RAD, normalize_joint_velocity
 from ctrl_world_ros.robot.adapters.chunks import ChunkSet, extract_chunks
 from ctrl_world_ros.robot.adapters.evaluation import predict_chunks
+from ctrl_world_ros.robot.adapters.gripper import GripperModel
 from ctrl_world_ros.robot.adapters.impedance import (
-    GripperModel, HISTORY_CANDIDATES, HistoryConfig, ImpedanceAdapter, ImpedanceConfig,
+    HISTORY_CANDIDATES, HistoryConfig, ImpedanceAdapter, ImpedanceConfig,
     ImpedanceModel, PRIOR, SHRUNK)
 from ctrl_world_ros.robot.adapters.tracking import flange_frame, FlangeFrame
 from ctrl_world_ros.robot.episode import RecordedEpisode

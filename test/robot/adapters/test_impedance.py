@@ -13,8 +13,8 @@ from ctrl_world_ros.robot.adapters import (ImpedanceAdapter, load_adapter, Naive
 from ctrl_world_ros.robot.adapters.chunks import ChunkSet, extract_chunks
 from ctrl_world_ros.robot.adapters.crossval import cross_validate, refit_fitters, RefitBudget
 from ctrl_world_ros.robot.adapters.evaluation import joint_mae
-from ctrl_world_ros.robot.adapters.impedance import (GripperModel, ImpedanceConfig, ImpedanceModel,
-                                                     READY_POSE)
+from ctrl_world_ros.robot.adapters.gripper import GripperModel
+from ctrl_world_ros.robot.adapters.impedance import ImpedanceConfig, ImpedanceModel, READY_POSE
 from ctrl_world_ros.robot.adapters.impedance_fit import (fit_impedance, fit_impedance_chunks,
                                                          halted_chunks, ImpedanceFitConfig,
                                                          measure_command_phase)
@@ -172,36 +172,6 @@ def test_fit_config_rejects_bad_values():
         ImpedanceFitConfig(prior_weight=-1.0)
     with pytest.raises(ValueError, match='epochs'):
         RefitBudget(epochs=0)
-
-
-def test_gripper_model_delays_and_lags_its_commands():
-    gripper = GripperModel(delay=2, gain=0.5, rate=0.2)
-    out = gripper.predict(np.array([0.0, 1.0]), np.array([[1.0] * 6, [0.0] * 6]))
-    # the chunk's first command is taken as the one before it: the lag starts at once
-    np.testing.assert_allclose(out[0], [0.2, 0.4, 0.6, 0.8, 0.9, 0.95])
-    np.testing.assert_allclose(out[1], 1.0 - out[0])
-    step = GripperModel(delay=2, gain=1.0, rate=1.0).predict(0.0, np.array([0.0, 0, 1, 1, 1]))
-    np.testing.assert_allclose(step, [0, 0, 0, 0, 1])
-    with pytest.raises(ValueError, match='do not follow'):
-        gripper.predict(np.zeros(2), np.zeros((3, 4)))
-    with pytest.raises(ValueError, match='gain'):
-        GripperModel(gain=0.0)
-
-
-def test_gripper_fit_recovers_delay_and_gain(simulated):
-    truth = GripperModel(delay=2, gain=0.25, rate=1.0)
-    rng = np.random.default_rng(1)
-    episodes = []
-    for episode in simulated:
-        steps = episode.num_steps
-        commands = np.repeat(rng.random(steps // 25 + 1) > 0.5, 25)[:steps].astype(float)
-        positions = np.concatenate([[0.0], truth.predict(0.0, commands[:-1])])
-        episodes.append(DroidEpisode(
-            path=episode.path, episode_id=episode.episode_id, instruction='', success=True,
-            joint_position=episode.joint_position,
-            cartesian_position=episode.cartesian_position, gripper_position=positions,
-            joint_velocity=episode.joint_velocity, gripper_action=commands))
-    assert GripperModel.fit(episodes) == truth
 
 
 def test_halted_chunks_are_detected_and_left_out(simulated):
