@@ -26,8 +26,8 @@ import torch
 from ctrl_world_ros.model.cancellation import StopCheck
 from ctrl_world_ros.model.composite.geometry import ChunkGeometry, GeometryBuilder
 from ctrl_world_ros.model.composite.held_object import find_held_object, HeldObjectLayer
-from ctrl_world_ros.model.composite.model import (
-    CompositeWorldModel, unstack_views, warp_views)
+from ctrl_world_ros.model.composite.images import unstack_views, warp_views
+from ctrl_world_ros.model.composite.model import CompositeWorldModel
 from ctrl_world_ros.model.composite.support import support_height
 from ctrl_world_ros.robot.arm_geometry import ArmRenderer
 from ctrl_world_ros.robot.camera import RigCalibration

@@ -12,7 +12,8 @@ from ctrl_world_ros.model.composite.checkpoint import (
 from ctrl_world_ros.model.composite.config import (
     CompositeConfig, get_composite_config)
 from ctrl_world_ros.model.composite.geometry import GeometryBuilder, plane_homography
-from ctrl_world_ros.model.composite.model import CompositeWorldModel, unstack_views
+from ctrl_world_ros.model.composite.images import unstack_views
+from ctrl_world_ros.model.composite.model import CompositeWorldModel
 from ctrl_world_ros.model.loading import load_world_model
 from ctrl_world_ros.model.shipped import SIM_START
 from ctrl_world_ros.robot.arm_geometry import ArmRenderer

@@ -6,7 +6,7 @@ import torch
 
 from ctrl_world_ros.model.composite.config import CompositeConfig, get_composite_config
 from ctrl_world_ros.model.composite.geometry import GeometryBuilder
-from ctrl_world_ros.model.composite.model import unstack_views
+from ctrl_world_ros.model.composite.images import unstack_views
 from ctrl_world_ros.model.composite.rules import forced_candidates, NETWORK
 from ctrl_world_ros.robot.arm_geometry import ArmRenderer
 

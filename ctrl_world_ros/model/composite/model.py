@@ -41,6 +41,9 @@ from torch import nn
 from ctrl_world_ros.model.cancellation import check_stop, StopCheck
 from ctrl_world_ros.model.composite.config import CompositeConfig, get_composite_config
 from ctrl_world_ros.model.composite.geometry import ChunkGeometry
+from ctrl_world_ros.model.composite.images import (
+    fill_unseen_links, inpaint_views, remap_views, stack_masks, stack_views,
+    translation, warp_views)
 from ctrl_world_ros.model.composite.network import CompositeNetwork
 from ctrl_world_ros.model.composite.rules import forced_candidates
 
@@ -99,31 +102,6 @@ class ChunkInputs:
         return int(self.static.shape[1])
 
 
-def _stack_views(images: np.ndarray) -> np.ndarray:
-    """[..., V, H, W, 3] uint8 -> [..., 3, V*H, W] float32 in [-1, 1]."""
-    images = np.asarray(images)
-    moved = np.moveaxis(images, -1, -4)  # [..., 3, V, H, W]
-    shape = moved.shape
-    stacked = moved.reshape(shape[:-3] + (shape[-3] * shape[-2], shape[-1]))
-    return stacked.astype(np.float32) / 127.5 - 1.0
-
-
-def _stack_masks(masks: np.ndarray) -> np.ndarray:
-    """[..., V, H, W] -> [..., 1, V*H, W] float32."""
-    masks = np.asarray(masks, dtype=np.float32)
-    shape = masks.shape
-    return masks.reshape(shape[:-3] + (1, shape[-3] * shape[-2], shape[-1]))
-
-
-def unstack_views(stacked: torch.Tensor, num_views: int) -> np.ndarray:
-    """[..., 3, V*H, W] float in [-1, 1] -> [..., V, H, W, 3] uint8 (rounded)."""
-    shape = stacked.shape
-    height = shape[-2] // num_views
-    views = stacked.reshape(shape[:-2] + (num_views, height, shape[-1]))
-    pixels = ((views.clamp(-1.0, 1.0) + 1.0) * 127.5).round().to(torch.uint8)
-    return pixels.movedim(-4, -1).cpu().numpy()
-
-
 def _first_argmax(columns: Sequence[torch.Tensor]) -> torch.Tensor:
     """Return [N, 1, H, W] int64: the index of the largest of K columns [N, 1, H, W].
 
@@ -137,83 +115,6 @@ def _first_argmax(columns: Sequence[torch.Tensor]) -> torch.Tensor:
         chosen = torch.where(larger, k, chosen)
         best = torch.where(larger, column, best)
     return chosen
-
-
-def warp_views(images: np.ndarray, homography: np.ndarray) -> np.ndarray:
-    """Warp views [V, H, W, 3] uint8 by per-view H [V, 3, 3] (target -> source pixels)."""
-    import cv2
-
-    out = np.empty_like(images)
-    for view in range(images.shape[0]):
-        matrix = homography[view]
-        if np.allclose(matrix, np.eye(3), atol=1e-9):
-            out[view] = images[view]
-            continue
-        height, width = images.shape[1:3]
-        out[view] = cv2.warpPerspective(images[view], matrix.astype(np.float64), (width, height),
-                                        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                        borderMode=cv2.BORDER_REPLICATE)
-    return out
-
-
-def _remap(images: np.ndarray, source: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Return views [V, H, W, 3] sampled at ``source`` [V, H, W, 2] where ``valid`` [V, H, W]."""
-    import cv2
-
-    out = images.copy()
-    for view in range(images.shape[0]):
-        if valid[view].any():
-            moved = cv2.remap(images[view], source[view], None, cv2.INTER_LINEAR,
-                              borderMode=cv2.BORDER_REPLICATE)
-            np.copyto(out[view], moved, where=valid[view][..., None] > 0.5)
-    return out
-
-
-def _inpaint(images: np.ndarray, seen: np.ndarray) -> np.ndarray:
-    """Return views [V, H, W, 3] with the pixels not ``seen`` [V, H, W] inpainted (Telea)."""
-    import cv2
-
-    out = images.copy()
-    for view in range(images.shape[0]):
-        hole = ~seen[view]
-        if hole.any() and not hole.all():
-            out[view] = cv2.inpaint(images[view], hole.astype(np.uint8), 3, cv2.INPAINT_TELEA)
-    return out
-
-
-def _fill_unseen_links(first: np.ndarray, geo: ChunkGeometry, arms: np.ndarray,
-                       valid: np.ndarray) -> np.ndarray:
-    """Paint the arm pixels no frame shows with their link's colour; return the new valid.
-
-    ``first`` [V, H, W, 3] is the reference frame, ``arms`` [F, V, H, W, 3] the arm
-    candidate (changed in place), ``valid`` [F, V, H, W] where it is offered. A link's
-    colour is its median over the reference pixels that show it (8 at least).
-    """
-    valid = valid.copy()
-    for view in range(first.shape[0]):
-        shown = geo.reference_link[view]
-        colours = {}
-        for f in range(arms.shape[0]):
-            missing = (geo.future_link[f, view] >= 0) & (valid[f, view] < 0.5)
-            for index in np.unique(geo.future_link[f, view][missing]):
-                if index not in colours:
-                    pixels = first[view][shown == index]
-                    colours[index] = (np.median(pixels, axis=0).astype(np.uint8)
-                                      if len(pixels) >= 8 else None)
-                if colours[index] is None:
-                    continue
-                region = missing & (geo.future_link[f, view] == index)
-                arms[f, view][region] = colours[index]
-                valid[f, view][region] = 1.0
-    return valid
-
-
-def _translation(shift: np.ndarray) -> np.ndarray:
-    """Return H [V, 3, 3] that samples each view at pixel - shift (content moves by shift)."""
-    matrix = np.broadcast_to(np.eye(3), (shift.shape[0], 3, 3)).copy()
-    matrix[:, 0, 2] = -shift[:, 0]
-    matrix[:, 1, 2] = -shift[:, 1]
-    return matrix
 
 
 class CompositeWorldModel(nn.Module):
@@ -314,21 +215,21 @@ class CompositeWorldModel(nn.Module):
                      and geo.reference_source is not None else None)
             statics.append(np.stack([warp_views(current[b], geo.homography[f])
                                      for f in range(frames)]))
-            carrieds.append(np.stack([warp_views(current[b], _translation(geo.shift[f]))
+            carrieds.append(np.stack([warp_views(current[b], translation(geo.shift[f]))
                                       for f in range(frames)]))
             arm_valids.append(geo.arm_valid)
             if cfg.use_arm_warp:
-                arms.append(np.stack([_remap(current[b], geo.arm_source[f], geo.arm_valid[f])
+                arms.append(np.stack([remap_views(current[b], geo.arm_source[f], geo.arm_valid[f])
                                       for f in range(frames)]))
             if first is not None:
                 self._from_reference(first, geo, statics[-1], arms[-1] if cfg.use_arm_warp
                                      else None)
                 arm_valids[-1] = np.maximum(geo.arm_valid, geo.reference_valid)
                 if cfg.use_arm_warp and cfg.fill_unseen_links:
-                    arm_valids[-1] = _fill_unseen_links(first, geo, arms[-1], arm_valids[-1])
+                    arm_valids[-1] = fill_unseen_links(first, geo, arms[-1], arm_valids[-1])
             if cfg.inpaint_memory:
                 memory[b] = np.where(valid[b][..., None], memory[b], current[b])
-                memory[b] = _inpaint(memory[b], valid[b])
+                memory[b] = inpaint_views(memory[b], valid[b])
                 offered[b] = True
             if cfg.geometry_rules:
                 forced.append(forced_candidates(
@@ -349,20 +250,20 @@ class CompositeWorldModel(nn.Module):
         calibrated = np.array([float(g.calibrated and cfg.use_masks) for g in geometry],
                               np.float32)
         return ChunkInputs(
-            current=tensor(_stack_views(current)),
-            static=tensor(_stack_views(np.stack(statics))),
-            carried=tensor(_stack_views(np.stack(carrieds))),
-            memory=tensor(_stack_views(memory)),
-            memory_valid=tensor(_stack_masks(valid)),
-            arm_current=tensor(_stack_masks(masks('arm_current'))),
-            arm_future=tensor(_stack_masks(masks('arm_future'))),
-            change=tensor(_stack_masks(change)),
+            current=tensor(stack_views(current)),
+            static=tensor(stack_views(np.stack(statics))),
+            carried=tensor(stack_views(np.stack(carrieds))),
+            memory=tensor(stack_views(memory)),
+            memory_valid=tensor(stack_masks(valid)),
+            arm_current=tensor(stack_masks(masks('arm_current'))),
+            arm_future=tensor(stack_masks(masks('arm_future'))),
+            change=tensor(stack_masks(change)),
             calibrated=tensor(calibrated),
             features=tensor(self.pose_features(current_pose, future_poses)),
-            memory_offered=tensor(_stack_masks(offered)),
-            arm=tensor(_stack_views(np.stack(arms))) if cfg.use_arm_warp else None,
-            arm_valid=tensor(_stack_masks(np.stack(arm_valids))) if cfg.use_arm_warp else None,
-            forced=(tensor(_stack_masks(np.stack(forced))).long() if cfg.geometry_rules
+            memory_offered=tensor(stack_masks(offered)),
+            arm=tensor(stack_views(np.stack(arms))) if cfg.use_arm_warp else None,
+            arm_valid=tensor(stack_masks(np.stack(arm_valids))) if cfg.use_arm_warp else None,
+            forced=(tensor(stack_masks(np.stack(forced))).long() if cfg.geometry_rules
                     else None))
 
     @staticmethod
@@ -380,8 +281,8 @@ class CompositeWorldModel(nn.Module):
                 warped = warp_views(first, geo.reference_homography[f])
                 np.copyto(statics[f], warped, where=seen[..., None])
             if arms is not None:
-                np.copyto(arms[f], _remap(first, geo.reference_source[f],
-                                          geo.reference_valid[f]),
+                np.copyto(arms[f], remap_views(first, geo.reference_source[f],
+                                               geo.reference_valid[f]),
                           where=geo.reference_valid[f][..., None] > 0.5)
 
     # ------------------------------------------------------------------ denoiser
