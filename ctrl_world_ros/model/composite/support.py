@@ -166,10 +166,7 @@ def _agreed_surface(memory: np.ndarray, memory_valid: np.ndarray,
         points = np.concatenate([grid, np.full((len(grid), 1), level)], axis=1)
         colours, seen, level_pixels = [], np.ones(len(grid), bool), []
         for view in views:
-            uv = np.round(project_points(cameras[view], points)[0]).astype(int)
-            inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (
-                uv[:, 1] < height)
-            uv = np.clip(uv, 0, [width - 1, height - 1])
+            uv, inside = _project(cameras[view], points, height, width)
             seen &= inside & memory_valid[view][uv[:, 1], uv[:, 0]]
             colours.append(memory[view][uv[:, 1], uv[:, 0]].astype(np.float32))
             level_pixels.append(uv)
@@ -284,22 +281,22 @@ def _hull_top(memory: np.ndarray, memory_valid: np.ndarray,
     tables = [_table_around(memory[view], cameras[view], np.append(xy, levels[-1] / 2.0), size)
               for view in views]
 
-    def colours(view: int, points: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        uv = np.round(project_points(cameras[view], points)[0]).astype(int)
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
-        uv = np.clip(uv, 0, [width - 1, height - 1])
-        return memory[view][uv[:, 1], uv[:, 0]].astype(np.float32), inside & memory_valid[
-            view][uv[:, 1], uv[:, 0]]
+    def colours(view: int, points: np.ndarray) -> np.ndarray:
+        uv, _ = _project(cameras[view], points, height, width)
+        return memory[view][uv[:, 1], uv[:, 0]].astype(np.float32)
 
     inside_hull = []
     for level in levels:
         points = np.concatenate([grid, np.full((len(grid), 1), level)], axis=1)
-        (first, seen_first), (second, seen_second) = (colours(view, points) for view in views)
-        on_object = seen_first & seen_second
-        for index, (colour, view) in enumerate(((first, views[0]), (second, views[1]))):
-            table = _pixels_at(tables[index], cameras[view], points)
-            on_object &= np.linalg.norm(colour - table, axis=-1) > COLOUR_THRESHOLD
-        alike = np.linalg.norm(chromaticity(first) - chromaticity(second),
+        on_object, seen = np.ones(len(grid), bool), []
+        for index, view in enumerate(views):
+            uv, inside = _project(cameras[view], points, height, width)
+            colour = memory[view][uv[:, 1], uv[:, 0]].astype(np.float32)
+            table = tables[index][uv[:, 1], uv[:, 0]].astype(np.float32)
+            on_object &= inside & memory_valid[view][uv[:, 1], uv[:, 0]] & (
+                np.linalg.norm(colour - table, axis=-1) > COLOUR_THRESHOLD)
+            seen.append(colour)
+        alike = np.linalg.norm(chromaticity(seen[0]) - chromaticity(seen[1]),
                                axis=-1) < CHROMA_THRESHOLD
         inside_hull.append(on_object.mean() >= HULL_FRACTION
                            and (on_object & alike).mean() >= HULL_ALIKE)
@@ -317,17 +314,21 @@ def _hull_top(memory: np.ndarray, memory_valid: np.ndarray,
     ring = np.concatenate([xy + around, np.full((len(angles), 1), levels[top] / 2.0)], axis=1)
     spread = np.ones(len(ring), bool)
     for view in views:
-        solid_colour = chromaticity(colours(view, middle)[0]).mean(axis=0)
-        spread &= np.linalg.norm(chromaticity(colours(view, ring)[0]) - solid_colour,
+        solid_colour = chromaticity(colours(view, middle)).mean(axis=0)
+        spread &= np.linalg.norm(chromaticity(colours(view, ring)) - solid_colour,
                                  axis=-1) < CHROMA_THRESHOLD
     if spread.mean() >= RING_ALIKE:
         return None
     return float(levels[top])
 
 
-def _pixels_at(image: np.ndarray, camera: CameraCalibration, points: np.ndarray) -> np.ndarray:
-    """Return [N, 3] float the colours of ``image`` [H, W, 3] where ``points`` [N, 3] project."""
-    height, width = image.shape[:2]
-    uv = np.clip(np.round(project_points(camera, points)[0]).astype(int), 0,
-                 [width - 1, height - 1])
-    return image[uv[:, 1], uv[:, 0]].astype(np.float32)
+def _project(camera: CameraCalibration, points: np.ndarray, height: int,
+             width: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Return (pixels [N, 2], inside [N]) of ``points`` [N, 3] m in a ``height`` x ``width`` view.
+
+    The pixels are the nearest (u, v), clipped into the image; ``inside`` marks the points
+    that fall in it.
+    """
+    uv = np.round(project_points(camera, points)[0]).astype(int)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+    return np.clip(uv, 0, [width - 1, height - 1]), inside
