@@ -26,8 +26,9 @@ import torch
 from ctrl_world_ros.model.cancellation import StopCheck
 from ctrl_world_ros.model.composite.geometry import ChunkGeometry, GeometryBuilder
 from ctrl_world_ros.model.composite.held_object import find_held_object, HeldObjectLayer
-from ctrl_world_ros.model.composite.images import unstack_views, warp_views
+from ctrl_world_ros.model.composite.images import reference_static_views, unstack_views
 from ctrl_world_ros.model.composite.model import CompositeWorldModel
+from ctrl_world_ros.model.composite.relief import bare_reference, reference_relief
 from ctrl_world_ros.model.composite.support import support_height
 from ctrl_world_ros.robot.arm_geometry import ArmRenderer
 from ctrl_world_ros.robot.camera import RigCalibration
@@ -67,6 +68,8 @@ class CompositePredictor:
         self._valid: Optional[np.ndarray] = None
         self._first: Optional[np.ndarray] = None
         self._first_poses: Optional[np.ndarray] = None
+        self._relief: Optional[np.ndarray] = None  # [V, H, W] the first frame's heights
+        self._bare: Optional[np.ndarray] = None  # the first frame, its objects inpainted
         self._warned = False
         self._grasp_memory = cfg.grasp_memory if grasp_memory is None else bool(grasp_memory)
         self._layer: Optional[HeldObjectLayer] = None
@@ -96,8 +99,31 @@ class CompositePredictor:
             np.asarray(joints, np.float64)[None])[0]
         self._layer = (HeldObjectLayer(rig.on_flange) if rig is not None
                        and self._model.config.held_object else None)
+        self._relief, self._bare = self._first_relief(rig)
         if rig is not None:
             self._remember(images[None], self._builder.occupancy(self._first_poses, rig)[None])
+
+    def _first_relief(self, rig: Optional[RigCalibration]):
+        """Return the first frame's relief [V, H, W] and bare frame (None, None: not used).
+
+        With the config's ``wrist_relief`` (and ``reference_frame``): the flange cameras'
+        heights of the first frame from the fixed views
+        (:mod:`~ctrl_world_ros.model.composite.relief`), 0 in the fixed views.
+        """
+        cfg = self._model.config
+        if rig is None or not (cfg.wrist_relief and cfg.reference_frame):
+            return None, None
+        cameras = rig.at(self._first_poses[self._builder.renderer.flange_index])
+        relief = np.zeros(self._first.shape[:3], np.float32)
+        bare = self._first.copy()
+        for view, on_flange in enumerate(rig.on_flange):
+            if on_flange:
+                heights = reference_relief(self._first, cameras, rig.on_flange, view)
+                if heights is None:
+                    return None, None
+                relief[view] = heights
+                bare[view] = bare_reference(self._first[view], heights)
+        return relief, bare
 
     def _remember(self, frames: np.ndarray, occupied: np.ndarray) -> None:
         """Update the background memory with frames [N, V, H, W, 3], arm at [N, V, H, W]."""
@@ -126,10 +152,11 @@ class CompositePredictor:
         reference = self._first_poses if model.config.reference_frame else None
         geometry = self._builder.build(link_poses[0], link_poses[1:], float(grippers[0]),
                                        np.asarray(grippers[1:], np.float64), self._rig,
-                                       reference=reference)
+                                       reference=reference, relief=self._relief)
         valid = self._valid if self._rig is not None else np.zeros_like(self._valid)
         inputs = model.prepare(current[None], [geometry], self._background[None], valid[None],
-                               poses[:1], poses[None, 1:], reference=self._first[None])
+                               poses[:1], poses[None, 1:], reference=self._first[None],
+                               reference_bare=None if self._bare is None else self._bare[None])
         frames, generated = model.sample(inputs, self._steps, generator, should_stop,
                                          hard=model.config.hard_mixture, return_generated=True)
         views = model.config.num_views
@@ -186,7 +213,7 @@ class CompositePredictor:
             holding = self._layer.held is not None and not released
             if geometry.reference_homography is not None and not holding:
                 # a flange camera's background: used where the cube was, once it is let go
-                static = warp_views(self._first, geometry.reference_homography[index])
+                static = reference_static_views(self._first, self._bare, geometry, index)
                 seen = geometry.reference_static_valid[index] > 0.5
                 flange_view = np.array(self._rig.on_flange)[:, None, None] & seen
                 filled = np.where(flange_view[..., None], static, filled)

@@ -118,3 +118,28 @@ def test_the_sampling_settings_are_validated_and_old_configs_load_without_them()
     legacy = CompositeConfig.from_dict(data)
     assert (legacy.reference_frame, legacy.generated_logit_offset, legacy.remember_generated,
             legacy.fill_unseen_links) == (False, 0.0, True, False)
+
+
+def test_with_a_relief_a_still_flange_camera_shows_the_reference_as_it_is(start, tiny_model):
+    config = get_composite_config('composite_tiny')
+    builder = GeometryBuilder(ArmRenderer(), config.view_height, config.view_width, 3)
+    poses = builder.renderer.link_poses(np.stack([start.joint_position] * 2))
+    relief = np.zeros((3, config.view_height, config.view_width), np.float32)
+    relief[2, 10:20, 20:40] = 0.04  # an object in the wrist view
+    geometry = builder.build(poses[0], poses[1:], start.gripper_position,
+                             np.array([start.gripper_position]), start.calibration,
+                             reference=poses[0], relief=relief)
+    grid = np.stack(np.meshgrid(np.arange(config.view_width),
+                                np.arange(config.view_height)), -1)
+    assert np.abs(geometry.reference_static_source[0, 2] - grid).max() < 0.5
+    assert not geometry.reference_static_bare[0, 2].any()
+    assert geometry.reference_static_valid[0, 2].mean() > 0.99
+    # the wrist's static candidate is the reference itself, the object included
+    degraded = np.full_like(start.images, 77)
+    model = tiny_model(reference_frame=True)
+    pose = np.zeros((1, 2, 7))
+    inputs = model.prepare(degraded[None], [geometry], degraded[None],
+                           np.ones((1,) + degraded.shape[:3], bool), pose[:, 0], pose[:, 1:],
+                           reference=start.images[None], reference_bare=degraded[None])
+    static = unstack_views(inputs.static[0], 3)[0, 2]
+    assert np.abs(static.astype(int) - start.images[2]).max() <= 1

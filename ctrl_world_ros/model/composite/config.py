@@ -18,7 +18,7 @@ _LEGACY = types.MappingProxyType({
     'use_arm_warp': False, 'inpaint_memory': False, 'grasp_memory': False,
     'hard_mixture': False, 'reference_frame': False, 'generated_logit_offset': 0.0,
     'remember_generated': True, 'fill_unseen_links': False, 'geometry_rules': False,
-    'held_object': False, 'grasp_fit': False})
+    'held_object': False, 'grasp_fit': False, 'wrist_relief': False})
 """Values of fields added later, for config.json files written before them."""
 
 
@@ -99,6 +99,11 @@ class CompositeConfig:
             model: on 40 fresh ranking seeds it agreed with the simulator in 416 / 480
             trials against 412 without, worse (208 against 213) on the 20 not used to
             choose it (``docs/results.md``, session 17).
+        wrist_relief: with ``reference_frame``, a camera on the flange sees the first
+            frame's objects where they stand, not flattened onto the table
+            (:mod:`~ctrl_world_ros.model.composite.relief`: each object's pixels of the
+            first frame get a height from the two fixed views, and a moved camera's pixel
+            shows the first surface down its ray; sampling only).
         pose_low: lower bound of the pose normalisation (xyz m, euler rad, gripper).
         pose_high: upper bound of the pose normalisation.
 
@@ -136,6 +141,7 @@ class CompositeConfig:
     geometry_rules: bool = True
     held_object: bool = True
     grasp_fit: bool = False
+    wrist_relief: bool = True
     pose_low: Tuple[float, ...] = (0.2, -0.6, -0.05, -math.pi, -math.pi, -math.pi, 0.0)
     pose_high: Tuple[float, ...] = (0.9, 0.6, 0.8, math.pi, math.pi, math.pi, 1.0)
 
@@ -178,7 +184,7 @@ class CompositeConfig:
         for name in ('use_memory', 'use_carried', 'use_masks', 'use_arm_warp',
                      'inpaint_memory', 'grasp_memory', 'hard_mixture', 'reference_frame',
                      'remember_generated', 'fill_unseen_links', 'geometry_rules',
-                     'held_object', 'grasp_fit'):
+                     'held_object', 'grasp_fit', 'wrist_relief'):
             if not isinstance(getattr(self, name), bool):
                 _fail(name, getattr(self, name), 'a bool')
         if len(self.pose_low) != 7 or len(self.pose_high) != 7 or not all(

@@ -33,6 +33,7 @@ from typing import Optional, Tuple
 import cv2
 import numpy as np
 
+from ctrl_world_ros.model.composite.relief import relief_source
 from ctrl_world_ros.robot.arm_geometry import ArmRenderer
 from ctrl_world_ros.robot.camera import CameraCalibration, RigCalibration
 
@@ -63,7 +64,15 @@ class ChunkGeometry:
         reference_homography: [F, V, 3, 3] float32, future pixel -> reference pixel
             (static world; identity for fixed cameras).
         reference_static_valid: [F, V, H, W] float32 0/1, for a camera on the flange
-            where ``reference_homography`` lands inside the reference view (0 elsewhere).
+            where ``reference_homography`` (or ``reference_static_source``) lands inside
+            the reference view (0 elsewhere).
+        reference_static_source: [F, V, H, W, 2] float32, with the first frame's relief
+            (:mod:`~ctrl_world_ros.model.composite.relief`): for a camera on the flange
+            the reference pixel each pixel shows, objects where they stand (replaces
+            ``reference_homography`` there; None without a relief).
+        reference_static_bare: [F, V, H, W] bool, where such a pixel sees the table that
+            an object hides in the reference (to be taken from the reference with its
+            objects inpainted away).
         future_link: [F, V, H, W] int16, the link shown at each pixel of a future frame
             (the most distal one covering it; -1: no link, or a camera on the flange).
         reference_link: [V, H, W] int16, the same for the reference frame.
@@ -87,6 +96,8 @@ class ChunkGeometry:
     reference_valid: Optional[np.ndarray] = None
     reference_homography: Optional[np.ndarray] = None
     reference_static_valid: Optional[np.ndarray] = None
+    reference_static_source: Optional[np.ndarray] = None
+    reference_static_bare: Optional[np.ndarray] = None
     future_link: Optional[np.ndarray] = None
     reference_link: Optional[np.ndarray] = None
     on_flange: Optional[Tuple[bool, ...]] = None
@@ -108,6 +119,13 @@ def plane_homography(target: CameraCalibration, current: CameraCalibration,
     inner = np.outer(o_t - o_c, e_z) - o_t[2] * np.eye(3)
     matrix = k_c @ r_c.T @ inner @ r_t @ np.linalg.inv(k_t)
     return matrix / matrix[2, 2] if abs(matrix[2, 2]) > 1e-12 else matrix
+
+
+def _inside(source: np.ndarray) -> np.ndarray:
+    """Return [H, W] float32: 1 where pixels ``source`` [H, W, 2] (u, v) lie in the view."""
+    height, width = source.shape[:2]
+    return ((source[..., 0] >= -0.5) & (source[..., 0] <= width - 0.5) & (
+        source[..., 1] >= -0.5) & (source[..., 1] <= height - 0.5)).astype(np.float32)
 
 
 class GeometryBuilder:
@@ -174,7 +192,8 @@ class GeometryBuilder:
 
     def build(self, current: np.ndarray, future: np.ndarray, gripper_current: float,
               gripper_future: np.ndarray, rig: Optional[RigCalibration],
-              reference: Optional[np.ndarray] = None) -> ChunkGeometry:
+              reference: Optional[np.ndarray] = None,
+              relief: Optional[np.ndarray] = None) -> ChunkGeometry:
         """Return the geometry of a chunk.
 
         Args:
@@ -185,6 +204,9 @@ class GeometryBuilder:
             rig: the rig calibration at the model's view size, or None.
             reference: [L, 4, 4] link poses of the reference frame, or None (no
                 ``reference_*`` fields).
+            relief: [V, H, W] float32 the reference frame's heights above the table
+                (:func:`~ctrl_world_ros.model.composite.relief.reference_relief`; used for
+                the cameras on the flange), or None: the table plane.
 
         """
         frames = future.shape[0]
@@ -244,15 +266,16 @@ class GeometryBuilder:
                                  hand_link=self._flange)
         if reference is None:
             return geometry
-        return self._with_reference(geometry, reference, future, future_bits, rig)
+        return self._with_reference(geometry, reference, future, future_bits, rig, relief)
 
     def _with_reference(self, geometry: ChunkGeometry, reference: np.ndarray,
                         future: np.ndarray, future_bits: np.ndarray,
-                        rig: RigCalibration) -> ChunkGeometry:
+                        rig: RigCalibration, relief: Optional[np.ndarray]) -> ChunkGeometry:
         """Return ``geometry`` with the ``reference_*`` fields.
 
         ``reference`` [L, 4, 4] are the reference frame's link poses, ``future`` [F, L, 4, 4]
-        the future frames', ``future_bits`` [F, V, H, W] their rendered links.
+        the future frames', ``future_bits`` [F, V, H, W] their rendered links, ``relief``
+        as in :meth:`build`.
         """
         renderer = self._renderer
         frames = future.shape[0]
@@ -271,6 +294,9 @@ class GeometryBuilder:
             if bits is not None:
                 reference_link[view] = self._top_link(bits & ~carry)
         homography = np.broadcast_to(np.eye(3, dtype=np.float32), (frames, v, 3, 3)).copy()
+        static_source = None if relief is None else np.broadcast_to(
+            self._grid, (frames, v, h, w, 2)).copy()
+        bare = None if relief is None else np.zeros((frames, v, h, w), bool)
         for f in range(frames):
             cams = rig.at(future[f][self._flange])
             for view in range(v):
@@ -278,6 +304,11 @@ class GeometryBuilder:
                     matrix = plane_homography(cams[view], cams_ref[view])
                     homography[f, view] = matrix
                     static_valid[f, view] = self._lands_inside(matrix)
+                    if relief is not None:
+                        static_source[f, view], bare[f, view] = relief_source(
+                            cams[view], cams_ref[view], relief[view], self._grid,
+                            plane_homography)
+                        static_valid[f, view] = _inside(static_source[f, view])
                     continue
                 future_link[f, view] = self._top_link(future_bits[f, view] & ~carry)
                 self._link_sources(future_bits[f, view] & ~carry, every_link, bits_ref[view],
@@ -286,6 +317,7 @@ class GeometryBuilder:
                                    top_now=reference_link[view])
         return replace(geometry, reference_source=source, reference_valid=valid,
                        reference_homography=homography, reference_static_valid=static_valid,
+                       reference_static_source=static_source, reference_static_bare=bare,
                        future_link=future_link, reference_link=reference_link)
 
     def _lands_inside(self, matrix: np.ndarray) -> np.ndarray:

@@ -4,9 +4,12 @@ The views are stacked along the height for the network (:func:`stack_views`, [V,
 uint8 <-> [3, V*H, W] float in [-1, 1]); the candidates are the current frame warped by a
 per-view homography (:func:`warp_views`, :func:`translation`), remapped link by link
 (:func:`remap_views`), inpainted where no frame saw (:func:`inpaint_views`), or painted
-with a link's colour where no frame showed it (:func:`fill_unseen_links`). Plain numpy +
-OpenCV.
+with a link's colour where no frame showed it (:func:`fill_unseen_links`); a camera on the
+flange sees the first frame's static world from its pose (:func:`reference_static_views`).
+Plain numpy + OpenCV.
 """
+
+from typing import Optional
 
 import cv2
 import numpy as np
@@ -52,6 +55,27 @@ def warp_views(images: np.ndarray, homography: np.ndarray) -> np.ndarray:
         out[view] = cv2.warpPerspective(images[view], matrix.astype(np.float64), (width, height),
                                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                         borderMode=cv2.BORDER_REPLICATE)
+    return out
+
+
+def reference_static_views(first: np.ndarray, bare: Optional[np.ndarray], geo: ChunkGeometry,
+                           index: int) -> np.ndarray:
+    """Return views [V, H, W, 3] uint8: the first frame's static world at future frame ``index``.
+
+    ``first`` [V, H, W, 3] uint8 is the reference frame, ``bare`` the same with its objects
+    inpainted away (or None). For the cameras on the flange (the pixels where
+    ``geo.reference_static_valid``): the reference warped by the relief's sources where
+    ``geo`` has them (the table it hides behind an object from ``bare``), else by the
+    table-plane homography; the fixed views are ``first`` as is.
+    """
+    if geo.reference_static_source is None:
+        return warp_views(first, geo.reference_homography[index])
+    seen = geo.reference_static_valid[index]
+    out = remap_views(first, geo.reference_static_source[index], seen)
+    hidden = geo.reference_static_bare[index]
+    if bare is not None and hidden.any():
+        np.copyto(out, remap_views(bare, geo.reference_static_source[index], seen),
+                  where=hidden[..., None])
     return out
 
 

@@ -42,8 +42,8 @@ from ctrl_world_ros.model.cancellation import check_stop, StopCheck
 from ctrl_world_ros.model.composite.config import CompositeConfig, get_composite_config
 from ctrl_world_ros.model.composite.geometry import ChunkGeometry
 from ctrl_world_ros.model.composite.images import (
-    fill_unseen_links, inpaint_views, remap_views, stack_masks, stack_views,
-    translation, warp_views)
+    fill_unseen_links, inpaint_views, reference_static_views, remap_views, stack_masks,
+    stack_views, translation, warp_views)
 from ctrl_world_ros.model.composite.network import CompositeNetwork
 from ctrl_world_ros.model.composite.rules import forced_candidates
 
@@ -167,7 +167,8 @@ class CompositeWorldModel(nn.Module):
     def prepare(self, current: np.ndarray, geometry: Sequence[ChunkGeometry],
                 memory: np.ndarray, memory_valid: np.ndarray, current_pose: np.ndarray,
                 future_poses: np.ndarray,
-                reference: Optional[np.ndarray] = None) -> ChunkInputs:
+                reference: Optional[np.ndarray] = None,
+                reference_bare: Optional[np.ndarray] = None) -> ChunkInputs:
         """Return the inputs of B chunks.
 
         Args:
@@ -179,6 +180,9 @@ class CompositeWorldModel(nn.Module):
             future_poses: [B, F, 7] future poses.
             reference: [B, V, H, W, 3] uint8 the episodes' first frames (used with
                 ``config.reference_frame`` where a geometry has ``reference_*`` fields).
+            reference_bare: [B, V, H, W, 3] uint8 the same with their objects inpainted
+                (:func:`~ctrl_world_ros.model.composite.relief.bare_reference`), where a
+                geometry has a relief's ``reference_static_bare``; None: not used.
 
         """
         cfg = self.config
@@ -222,8 +226,9 @@ class CompositeWorldModel(nn.Module):
                 arms.append(np.stack([remap_views(current[b], geo.arm_source[f], geo.arm_valid[f])
                                       for f in range(frames)]))
             if first is not None:
-                self._from_reference(first, geo, statics[-1], arms[-1] if cfg.use_arm_warp
-                                     else None)
+                bare = None if reference_bare is None else reference_bare[b]
+                self._from_reference(first, bare, geo, statics[-1],
+                                     arms[-1] if cfg.use_arm_warp else None)
                 arm_valids[-1] = np.maximum(geo.arm_valid, geo.reference_valid)
                 if cfg.use_arm_warp and cfg.fill_unseen_links:
                     arm_valids[-1] = fill_unseen_links(first, geo, arms[-1], arm_valids[-1])
@@ -267,18 +272,19 @@ class CompositeWorldModel(nn.Module):
                     else None))
 
     @staticmethod
-    def _from_reference(first: np.ndarray, geo: ChunkGeometry, statics: np.ndarray,
-                        arms: Optional[np.ndarray]) -> None:
+    def _from_reference(first: np.ndarray, bare: Optional[np.ndarray], geo: ChunkGeometry,
+                        statics: np.ndarray, arms: Optional[np.ndarray]) -> None:
         """Overwrite candidates [F, V, H, W, 3] in place with the reference frame's pixels.
 
-        ``first`` [V, H, W, 3] is the reference frame: the arm candidate takes it where
-        ``reference_valid``, a flange camera's static candidate where
-        ``reference_static_valid``.
+        ``first`` [V, H, W, 3] is the reference frame (``bare``: with its objects
+        inpainted, or None): the arm candidate takes it where ``reference_valid``, a
+        flange camera's static candidate where ``reference_static_valid``
+        (:func:`~ctrl_world_ros.model.composite.images.reference_static_views`).
         """
         for f in range(statics.shape[0]):
             seen = geo.reference_static_valid[f] > 0.5
             if seen.any():
-                warped = warp_views(first, geo.reference_homography[f])
+                warped = reference_static_views(first, bare, geo, f)
                 np.copyto(statics[f], warped, where=seen[..., None])
             if arms is not None:
                 np.copyto(arms[f], remap_views(first, geo.reference_source[f],
