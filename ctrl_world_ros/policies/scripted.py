@@ -63,6 +63,9 @@ _PUSH = 'push'
 _HOME = 'home'
 _DONE = 'done'
 
+REFINED_EVENT = 'refined in the wrist view'
+"""The event of a wrist refinement (then ': X Y', the target in the base frame, m)."""
+
 _REACHED = {_APPROACH: 0.012, _DESCEND: 0.006, _LIFT: 0.03, _CARRY: 0.015, _LOWER: 0.01,
             _RETREAT: 0.03, _BEHIND: 0.015, _PUSH_DOWN: 0.008, _PUSH: 0.008}
 _HOME_TOLERANCE = 0.08
@@ -298,6 +301,7 @@ class ScriptedPickPolicy(Policy):
                 now = yaw_of(self._motion.kinematics.tcp_matrix(q)[:3, :3])
                 candidates = yaw + np.arange(-4, 5) * math.pi / 2
                 self._yaw = float(candidates[np.argmin(np.abs(candidates - now))])
+            self._events.append(f'{REFINED_EVENT}: {self._target[0]:.4f} {self._target[1]:.4f}')
         self._refined = True
 
     def _grasp_held(self, observation: PolicyObservation) -> bool:

@@ -95,10 +95,10 @@ class CompositeConfig:
             fingers (a finger coming down on an object holds nothing, the wrist camera
             sees it stay, the policy's check sees the miss), and what is held is carried
             centred between them (:func:`~ctrl_world_ros.model.composite.held_object.
-            find_held_object` with the flange pose; sampling only). Off in the shipped
-            model: on 40 fresh ranking seeds it agreed with the simulator in 416 / 480
-            trials against 412 without, worse (208 against 213) on the 20 not used to
-            choose it (``docs/results.md``, session 17).
+            find_held_object` with the flange pose; sampling only). On in the shipped
+            model since session 19, with ``wrist_relief``: without it the imagined wrist
+            view sent the picker's hand 1-2 cm beside the block, so the fit judged grasps
+            missed that held on the robot (``docs/results.md``).
         wrist_relief: with ``reference_frame``, a camera on the flange sees the first
             frame's objects where they stand, not flattened onto the table
             (:mod:`~ctrl_world_ros.model.composite.relief`: each object's pixels of the
