@@ -147,6 +147,32 @@ def pixel_rays(calibration: CameraCalibration,
     return calibration.pose[:3, 3].copy(), directions
 
 
+def plane_homography_pencil(target: CameraCalibration,
+                            current: CameraCalibration) -> Tuple[np.ndarray, np.ndarray]:
+    """Return (H0, H1) [3, 3]: target pixels -> current pixels via the plane z = h is H0 + h H1.
+
+    A pixel's ray from the target camera meets the plane; that point is projected into the
+    current camera (up to scale: normalise by the last entry). Both calibrations are in
+    the base frame, the same image size.
+    """
+    left = current.matrix @ current.pose[:3, :3].T
+    right = target.pose[:3, :3] @ np.linalg.inv(target.matrix)
+    o_t, o_c = target.pose[:3, 3], current.pose[:3, 3]
+    inner = np.outer(o_t - o_c, [0.0, 0.0, 1.0]) - o_t[2] * np.eye(3)
+    return left @ inner @ right, left @ right
+
+
+def plane_homography(target: CameraCalibration, current: CameraCalibration,
+                     plane_z: float = 0.0) -> np.ndarray:
+    """Return H [3, 3] mapping target-camera pixels to current-camera pixels via z = plane_z.
+
+    :func:`plane_homography_pencil` at ``plane_z``, normalised.
+    """
+    base, slope = plane_homography_pencil(target, current)
+    matrix = base + float(plane_z) * slope
+    return matrix / matrix[2, 2] if abs(matrix[2, 2]) > 1e-12 else matrix
+
+
 def triangulate(origins: Sequence[np.ndarray],
                 directions: Sequence[np.ndarray]) -> Tuple[np.ndarray, float]:
     """Least-squares point [3] nearest to two or more rays, and its RMS distance to them (m).

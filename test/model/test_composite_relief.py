@@ -3,10 +3,10 @@
 import cv2
 import numpy as np
 
-from ctrl_world_ros.model.composite.geometry import plane_homography
 from ctrl_world_ros.model.composite.relief import (bare_reference, reference_relief,
                                                    relief_source)
-from ctrl_world_ros.robot.camera import CameraCalibration, pixel_rays, project_points
+from ctrl_world_ros.robot.camera import (CameraCalibration, pixel_rays, plane_homography,
+                                         project_points)
 
 WIDTH, HEIGHT = 160, 96
 BOX_CENTRE = np.array([0.5, 0.1])
@@ -79,7 +79,7 @@ def test_a_moved_flange_camera_sees_the_box_top_where_it_is():
     above = _camera([0.5, 0.1, 0.2], [0.5, 0.1, 0.0])  # right above the box, close
     truth = _render(above)
     grid = np.stack(np.meshgrid(np.arange(WIDTH), np.arange(HEIGHT)), -1).astype(np.float32)
-    source, bare = relief_source(above, cameras[2], relief, grid, plane_homography)
+    source, bare = relief_source(above, cameras[2], relief, grid)
     centre, _ = project_points(above, np.array([*BOX_CENTRE, BOX_SIZE]))
     col, row = np.round(centre).astype(int)
     u, v = np.round(source[row, col]).astype(int)

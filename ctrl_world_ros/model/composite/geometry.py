@@ -35,7 +35,8 @@ import numpy as np
 
 from ctrl_world_ros.model.composite.relief import relief_source
 from ctrl_world_ros.robot.arm_geometry import ArmRenderer
-from ctrl_world_ros.robot.camera import CameraCalibration, RigCalibration
+from ctrl_world_ros.robot.camera import (CameraCalibration, plane_homography,
+                                         RigCalibration)
 
 
 @dataclass(frozen=True)
@@ -102,30 +103,6 @@ class ChunkGeometry:
     reference_link: Optional[np.ndarray] = None
     on_flange: Optional[Tuple[bool, ...]] = None
     hand_link: Optional[int] = None
-
-
-def plane_homography(target: CameraCalibration, current: CameraCalibration,
-                     plane_z: float = 0.0) -> np.ndarray:
-    """Return H [3, 3] mapping target-camera pixels to current-camera pixels via z = plane_z.
-
-    A pixel's ray from the target camera meets the plane; that point is projected into the
-    current camera. Both calibrations are in the base frame, same image size.
-    """
-    k_t, k_c = target.matrix, current.matrix
-    r_t, r_c = target.pose[:3, :3], current.pose[:3, :3]
-    o_t = target.pose[:3, 3] - np.array([0.0, 0.0, plane_z])
-    o_c = current.pose[:3, 3] - np.array([0.0, 0.0, plane_z])
-    e_z = np.array([0.0, 0.0, 1.0])
-    inner = np.outer(o_t - o_c, e_z) - o_t[2] * np.eye(3)
-    matrix = k_c @ r_c.T @ inner @ r_t @ np.linalg.inv(k_t)
-    return matrix / matrix[2, 2] if abs(matrix[2, 2]) > 1e-12 else matrix
-
-
-def _inside(source: np.ndarray) -> np.ndarray:
-    """Return [H, W] float32: 1 where pixels ``source`` [H, W, 2] (u, v) lie in the view."""
-    height, width = source.shape[:2]
-    return ((source[..., 0] >= -0.5) & (source[..., 0] <= width - 0.5) & (
-        source[..., 1] >= -0.5) & (source[..., 1] <= height - 0.5)).astype(np.float32)
 
 
 class GeometryBuilder:
@@ -306,9 +283,7 @@ class GeometryBuilder:
                     static_valid[f, view] = self._lands_inside(matrix)
                     if relief is not None:
                         static_source[f, view], bare[f, view] = relief_source(
-                            cams[view], cams_ref[view], relief[view], self._grid,
-                            plane_homography)
-                        static_valid[f, view] = _inside(static_source[f, view])
+                            cams[view], cams_ref[view], relief[view], self._grid)
                     continue
                 future_link[f, view] = self._top_link(future_bits[f, view] & ~carry)
                 self._link_sources(future_bits[f, view] & ~carry, every_link, bits_ref[view],

@@ -26,8 +26,8 @@ import cv2
 import numpy as np
 
 from ctrl_world_ros.model.composite.held_object import chromaticity, MIN_BRIGHTNESS
-from ctrl_world_ros.robot.camera import (CameraCalibration, pixel_rays, project_points,
-                                         triangulate)
+from ctrl_world_ros.robot.camera import (CameraCalibration, pixel_rays, plane_homography_pencil,
+                                         project_points, triangulate)
 
 MAX_HEIGHT = 0.1
 """The highest top an object may have, m."""
@@ -221,47 +221,66 @@ def reference_relief(images: np.ndarray, cameras: Sequence[CameraCalibration],
     return relief
 
 
-def _mapped(grid: np.ndarray, matrix: np.ndarray) -> np.ndarray:
-    """Return pixels [H, W, 2] float32: ``grid`` [H, W, 2] through homography ``matrix``."""
-    points = cv2.perspectiveTransform(grid.reshape(-1, 1, 2).astype(np.float64), matrix)
-    return points.reshape(grid.shape).astype(np.float32)
-
-
 def relief_source(target: CameraCalibration, reference: CameraCalibration,
-                  relief: np.ndarray, grid: np.ndarray,
-                  homography) -> Tuple[np.ndarray, np.ndarray]:
+                  relief: np.ndarray, grid: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """Return the reference pixel [H, W, 2] float32 each ``target`` pixel shows, and where bare.
 
-    ``relief`` [H, W] is the reference view's heights (:func:`reference_relief`),
-    ``grid`` [H, W, 2] the pixel coordinates (u, v), ``homography(target, reference,
-    plane_z)`` the plane-induced map of target pixels to reference pixels. A pixel takes
-    the first level (every :data:`LEVEL_STEP` down from the highest) at which its ray
-    meets a reference pixel of that height, to :data:`LEVEL_TOLERANCE`; one no level
-    explains, the table plane's. Bare [H, W] bool: such a pixel whose table point the
-    reference shows an object at (the table behind it, which the reference does not see).
+    ``relief`` [H, W] is the reference view's heights (:func:`reference_relief`), ``grid``
+    [H, W, 2] the pixel coordinates (u, v). A pixel takes the first level (every
+    :data:`LEVEL_STEP` down from the highest) at which its ray meets a reference pixel of
+    that height, to :data:`LEVEL_TOLERANCE`; one no level explains, the table plane's.
+    Bare [H, W] bool: such a pixel whose table point the reference shows an object at (the
+    table behind it, which the reference does not see). Only the pixels whose ray passes
+    over the objects' bounding box in the reference are searched.
     """
     height, width = relief.shape
-    source = _mapped(grid, homography(target, reference, 0.0))
-    open_ = np.ones((height, width), bool)
+    base, slope = plane_homography_pencil(target, reference)
+    pixels = np.concatenate([grid.reshape(-1, 2), np.ones((height * width, 1), np.float32)],
+                            axis=1)
+    # homogeneous [N, 3] each; float32 is precise to well below a pixel at these sizes
+    at_table = pixels @ base.T.astype(np.float32)
+    per_metre = pixels @ slope.T.astype(np.float32)
+    source = _dehomogenised(at_table)
+    bare = np.zeros(height * width, bool)
     top = float(relief.max())
-    for level in np.arange(top, LEVEL_TOLERANCE, -LEVEL_STEP) if top > 0 else ():
-        mapped = _mapped(grid, homography(target, reference, float(level)))
-        meets = open_ & (_height_at(relief, mapped) >= level - LEVEL_TOLERANCE) & (
-            _height_at(relief, mapped) <= level + LEVEL_TOLERANCE)
-        source[meets] = mapped[meets]
-        open_ &= ~meets
-    bare = open_ & (_height_at(relief, source) > LEVEL_TOLERANCE)
-    return source, bare
+    if top > LEVEL_TOLERANCE:
+        padded = np.pad(relief, 1, constant_values=-1.0).ravel()  # -1: outside the view
+        levels = np.arange(top, LEVEL_TOLERANCE, -LEVEL_STEP)
+        rows, cols = np.nonzero(relief > LEVEL_TOLERANCE)
+        low = np.array([cols.min(), rows.min()]) - 1.0
+        high = np.array([cols.max(), rows.max()]) + 1.0
+        at_top = _dehomogenised(at_table + top * per_metre)
+        over = np.all((np.maximum(source, at_top) >= low) & (np.minimum(source, at_top) <= high),
+                      axis=1)
+        candidates = np.flatnonzero(over)
+        lifted = at_table[candidates][None] + levels[:, None, None].astype(np.float32) * (
+            per_metre[candidates][None])
+        mapped = _dehomogenised(lifted)  # [L, n, 2]
+        found = padded[_padded_index(mapped, height, width)]
+        ahead = np.sign(lifted[..., 2]) == np.sign(at_table[candidates, 2])[None]  # same side
+        meets = (np.abs(found - levels[:, None]) <= LEVEL_TOLERANCE) & ahead
+        first = np.argmax(meets, axis=0)
+        hit = meets[first, np.arange(len(candidates))]
+        source[candidates[hit]] = mapped[first[hit], np.flatnonzero(hit)]
+        missed = candidates[~hit]
+        bare[missed] = padded[_padded_index(source[missed], height, width)] > LEVEL_TOLERANCE
+    return source.reshape(height, width, 2), bare.reshape(height, width)
 
 
-def _height_at(relief: np.ndarray, pixels: np.ndarray) -> np.ndarray:
-    """Return [H, W] the relief [H, W] at the nearest pixels [H, W, 2] (-1 outside it)."""
-    height, width = relief.shape
-    col, row = np.round(pixels[..., 0]), np.round(pixels[..., 1])
-    inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
-    values = relief[np.clip(row, 0, height - 1).astype(np.int64),
-                    np.clip(col, 0, width - 1).astype(np.int64)]
-    return np.where(inside, values, -1.0)
+def _dehomogenised(points: np.ndarray) -> np.ndarray:
+    """Return the pixels [..., 2] of homogeneous points [..., 3]."""
+    scale = points[..., 2:]
+    return points[..., :2] / np.where(np.abs(scale) > 1e-9, scale, np.float32(1e-9))
+
+
+def _padded_index(pixels: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Return indices [...] into a view padded by one pixel of the nearest pixels [..., 2].
+
+    Pixels outside the view index the padding.
+    """
+    col = np.clip(np.rint(pixels[..., 0]), -1, width).astype(np.int64) + 1
+    row = np.clip(np.rint(pixels[..., 1]), -1, height).astype(np.int64) + 1
+    return row * (width + 2) + col
 
 
 def bare_reference(image: np.ndarray, relief: np.ndarray) -> np.ndarray:
