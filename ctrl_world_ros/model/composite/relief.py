@@ -25,7 +25,8 @@ from typing import Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from ctrl_world_ros.model.composite.held_object import chromaticity, MIN_BRIGHTNESS
+from ctrl_world_ros.model.composite.held_object import (CHROMA_THRESHOLD, chromaticity,
+                                                        MIN_BRIGHTNESS)
 from ctrl_world_ros.robot.camera import (CameraCalibration, pixel_rays, plane_homography_pencil,
                                          project_points, triangulate)
 
@@ -41,6 +42,9 @@ NEIGHBOUR_ALIKE = 20.0
 MAX_REGIONS = 32
 """Regions of the flange view looked for in the fixed views at most (the largest)."""
 
+MIN_FIXED_PIXELS = 8
+"""Pixels an object's region in a fixed view needs (fewer: mostly hidden, its centroid off)."""
+
 MAX_OBJECT_FRACTION = 0.1
 """Share of a fixed view above which a region of one colour is the table, not an object."""
 
@@ -50,7 +54,7 @@ MAX_REGION_FRACTION = 0.25
 RAY_PIXELS = 3.0
 """How near (pixels) a fixed view's region must come to the image of a ray to be on it."""
 
-RAY_DISTANCE = 0.02
+RAY_DISTANCE = 0.04
 """How far (m) from the flange view's ray the fixed views may place an object on it."""
 
 MIN_RADIUS, MAX_RADIUS = 0.01, 0.15
@@ -68,6 +72,9 @@ COLOUR_ALIKE = 40.0
 CHROMA_ALIKE = 0.06
 """Chromaticity distance within which two views see one surface point lit differently."""
 
+MIN_SATURATION = 0.08
+"""Chromaticity distance from grey above which a colour tells an object's shaded faces."""
+
 
 def _alike(colour: np.ndarray, other: np.ndarray) -> np.ndarray:
     """Return [...] bool: whether colours [..., 3] float look like one surface point.
@@ -79,6 +86,21 @@ def _alike(colour: np.ndarray, other: np.ndarray) -> np.ndarray:
     bright = (colour.sum(axis=-1) >= MIN_BRIGHTNESS) & (other.sum(axis=-1) >= MIN_BRIGHTNESS)
     tint = np.linalg.norm(chromaticity(colour) - chromaticity(other), axis=-1) < CHROMA_ALIKE
     return near | (bright & tint)
+
+
+def _of_object(pixels: np.ndarray, colour: np.ndarray) -> np.ndarray:
+    """Return [H, W] bool: the pixels [H, W, 3] float of an object whose face has ``colour``.
+
+    A saturated colour (chromaticity :data:`MIN_SATURATION` from grey): every pixel of its
+    chromaticity (to the held object's ``CHROMA_THRESHOLD``), bright enough to tell (its
+    faces lit or shaded); a grey or white one:
+    the pixels alike it (:func:`_alike`).
+    """
+    tint = chromaticity(colour)
+    if np.linalg.norm(tint - 1.0 / 3.0) < MIN_SATURATION or colour.sum() < MIN_BRIGHTNESS:
+        return _alike(pixels, colour[None, None, :])
+    return (np.linalg.norm(chromaticity(pixels) - tint, axis=-1) < CHROMA_THRESHOLD) & (
+        pixels.sum(axis=-1) >= MIN_BRIGHTNESS)
 
 
 def _regions(image: np.ndarray):
@@ -115,10 +137,11 @@ def _fixed_centroid(image: np.ndarray, camera: CameraCalibration, colour: np.nda
                     ray: Tuple[np.ndarray, np.ndarray]) -> Optional[np.ndarray]:
     """Return the pixel centroid (u, v) of the object of ``colour`` on ``ray`` in a fixed view.
 
-    The object: the connected region of pixels alike ``colour`` [3] that comes nearest
+    The object: the connected region of pixels of its colour (:func:`_of_object`: all its
+    faces, lit or shaded) that comes nearest
     the ray's image (its points from the table to :data:`MAX_HEIGHT`), within
-    :data:`RAY_PIXELS`; None where there is none, or where it covers more than
-    :data:`MAX_OBJECT_FRACTION` of the view.
+    :data:`RAY_PIXELS`; None where there is none, or where it has fewer than
+    :data:`MIN_FIXED_PIXELS` or covers more than :data:`MAX_OBJECT_FRACTION` of the view.
     """
     origin, direction = ray
     levels = np.linspace(0.0, MAX_HEIGHT, 9)
@@ -127,7 +150,7 @@ def _fixed_centroid(image: np.ndarray, camera: CameraCalibration, colour: np.nda
     line = line[depth > 1e-3]
     if len(line) < 2:
         return None
-    alike = _alike(image.astype(np.float32), colour[None, None, :])
+    alike = _of_object(image.astype(np.float32), colour)
     count, labels = cv2.connectedComponents(alike.astype(np.uint8), connectivity=8)
     sizes = np.bincount(labels.ravel(), minlength=count)
     rows, cols = np.nonzero(labels)
@@ -141,8 +164,8 @@ def _fixed_centroid(image: np.ndarray, camera: CameraCalibration, colour: np.nda
     if distance[nearest] > RAY_PIXELS:
         return None
     label = labels[rows[nearest], cols[nearest]]
-    if sizes[label] > MAX_OBJECT_FRACTION * image.shape[0] * image.shape[1]:
-        return None  # the table (or the floor) itself, not an object on it
+    if not MIN_FIXED_PIXELS <= sizes[label] <= MAX_OBJECT_FRACTION * labels.size:
+        return None  # a sliver (the object mostly hidden), or the table (or floor) itself
     return pixels[labels[rows, cols] == label].mean(axis=0)
 
 
