@@ -140,7 +140,7 @@ class CompositeConfig:
     fill_unseen_links: bool = False
     geometry_rules: bool = True
     held_object: bool = True
-    grasp_fit: bool = False
+    grasp_fit: bool = True
     wrist_relief: bool = True
     pose_low: Tuple[float, ...] = (0.2, -0.6, -0.05, -math.pi, -math.pi, -math.pi, 0.0)
     pose_high: Tuple[float, ...] = (0.9, 0.6, 0.8, math.pi, math.pi, math.pi, 1.0)
