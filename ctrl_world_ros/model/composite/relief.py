@@ -93,8 +93,7 @@ def _of_object(pixels: np.ndarray, colour: np.ndarray) -> np.ndarray:
 
     A saturated colour (chromaticity :data:`MIN_SATURATION` from grey): every pixel of its
     chromaticity (to the held object's ``CHROMA_THRESHOLD``), bright enough to tell (its
-    faces lit or shaded); a grey or white one:
-    the pixels alike it (:func:`_alike`).
+    faces lit or shaded); a grey or white one: the pixels alike it (:func:`_alike`).
     """
     tint = chromaticity(colour)
     if np.linalg.norm(tint - 1.0 / 3.0) < MIN_SATURATION or colour.sum() < MIN_BRIGHTNESS:
